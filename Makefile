@@ -1,0 +1,37 @@
+# fusion_jax: every target sets up .venv first (a fresh machine needs only python3 >= 3.11).
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+SEQ ?=
+TUM_ROOT ?= data/tum
+FRAMES ?=
+ARGS ?=
+
+.PHONY: install test bench eval train lint clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest tests $(ARGS)
+
+bench: $(STAMP)
+	$(BIN)/python -m fusion_jax.bench $(ARGS)
+
+eval: $(STAMP)
+	$(BIN)/python -m eval $(if $(SEQ),--seq $(SEQ)) --tum-root '$(TUM_ROOT)' $(if $(FRAMES),--frames $(FRAMES)) $(ARGS)
+
+train: $(STAMP)
+	$(BIN)/python -m train $(ARGS)
+
+lint: $(STAMP)
+	$(BIN)/ruff check fusion_jax train eval tests
+
+clean:
+	rm -rf $(VENV) results .pytest_cache
