@@ -1,19 +1,83 @@
-"""fusion_jax: probabilistic fusion of learned depth priors with photometric cost volumes, in JAX."""
+"""fusion_jax: probabilistic fusion of learned depth priors with photometric cost volumes, in JAX.
+
+The numerical core is pure JAX (arrays in, arrays out); I/O lives in ``fusion_jax.data``, the network
+in ``fusion_jax.network``, the evaluation and training CLIs in ``eval`` and ``train``.
+"""
 
 from ._bins import bin_depths, bin_edges, depth_to_bin
 from ._camera import Intrinsics, backproject, pose_from_matrix, relative_pose
 from ._config import FusionConfig
+from ._extraction import (
+    Extraction,
+    argmax_depth,
+    expected_depth,
+    extract_depth,
+    extraction_cost,
+    initial_depth,
+)
+from ._fusion import fuse, fuse_log_likelihood
+from ._image import bilinear_sample, box_sum_3x3, normalise_image
+from ._kde import kde_log_pdf, kde_pdf
+from ._mapper import (
+    KeyframeState,
+    add_frame,
+    as_pose,
+    extract,
+    inlier_fraction,
+    init_keyframe,
+    needs_new_keyframe,
+)
+from ._occupancy import (
+    distribution_to_occupancy,
+    occupancy_to_distribution,
+    warp_distribution,
+    warp_occupancy,
+)
+from ._photometric import patch_ssd, photometric_cost_volume, photometric_log_likelihood, warp_coordinates
+from ._prior import Prior, constant_prior, uniform_prior
+from ._regularisers import normal_cost, normal_residuals, tv_cost
 
 __all__ = [
+    "Extraction",
     "FusionConfig",
     "Intrinsics",
+    "KeyframeState",
+    "Prior",
+    "add_frame",
+    "argmax_depth",
+    "as_pose",
     "backproject",
+    "bilinear_sample",
     "bin_depths",
     "bin_edges",
+    "box_sum_3x3",
+    "constant_prior",
     "depth_to_bin",
+    "distribution_to_occupancy",
+    "expected_depth",
+    "extract",
+    "extract_depth",
+    "extraction_cost",
+    "fuse",
+    "fuse_log_likelihood",
+    "init_keyframe",
+    "initial_depth",
+    "inlier_fraction",
+    "kde_log_pdf",
+    "kde_pdf",
+    "needs_new_keyframe",
+    "normal_cost",
+    "normal_residuals",
+    "normalise_image",
+    "occupancy_to_distribution",
+    "patch_ssd",
+    "photometric_cost_volume",
+    "photometric_log_likelihood",
     "pose_from_matrix",
     "relative_pose",
+    "tv_cost",
+    "uniform_prior",
+    "warp_coordinates",
+    "warp_distribution",
+    "warp_occupancy",
 ]
-from ._prior import Prior, constant_prior, uniform_prior  # noqa: E402
-
-__all__ += ["Prior", "constant_prior", "uniform_prior"]

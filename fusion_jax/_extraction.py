@@ -1,0 +1,195 @@
+"""Depth extraction: minimise c(d) = c_f(d) + lambda c_reg(d) over the depth map.
+
+    c_f(d) = -sum_i log f_i(d_i)            (the KDE of each pixel's fused distribution)
+    c_reg  = c_n (normals + occlusions, lambda = 1e7) | c_tv (lambda = 1e2) | 0 (smoothing only)
+
+Solvers:
+- ``"lbfgs"`` (default): ``optimistix.LBFGS``. BFGS would keep a dense N x N inverse Hessian, 49,152^2
+  floats = 9.7 GB at 256x192; L-BFGS keeps a few vector pairs and NonlinearCG only one, and L-BFGS
+  converges in fewer steps on this smooth, badly scaled problem. The normal term (lambda = 1e7) makes the
+  problem as ill-conditioned as a 2D Laplacian, so L-BFGS runs in preconditioned variables:
+  d = d0 + D^-1/2 sum_l upsample_l(z_l), a Jacobi scaling (D = 1 / sigma^2 + lambda diag(H_reg), H_reg
+  the regulariser's Hessian, constant for c_n) of a hierarchical basis over an image pyramid.
+- ``"gd"``: the paper's reference, ``config.gd_steps`` steps of gradient descent with step size 0.2
+  (0.05 for TV). Taken literally (raw gradient) that step diverges at once: the normal term's curvature
+  is about 2 lambda = 2e7 per pixel. The paper does not say how its gradient was scaled; we apply the
+  step to the same Jacobi-preconditioned gradient, d <- d - eta g / D, which is stable for eta < 1.
+- ``"none"``: the initial depth (argmax of the volume: the paper's "No Optimisation").
+
+Gradients flow through all three: ``gd`` is unrolled, ``lbfgs`` uses optimistix's implicit adjoint
+(the implicit function theorem at the optimum, solved with conjugate gradients).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import optimistix as optx
+from jaxtyping import Array, Float, Int
+
+from ._bins import bin_depths
+from ._camera import Intrinsics
+from ._config import FusionConfig
+from ._fusion import safe_log
+from ._kde import kde_log_pdf_from_log
+from ._regularisers import normal_cost, normal_cost_diagonal, tv_cost, tv_cost_diagonal
+
+Regulariser = Literal["none", "tv", "normals"]
+Init = Literal["argmax", "expected"]
+Solver = Literal["lbfgs", "gd", "none"]
+REGULARISERS = ("none", "tv", "normals")
+INITS = ("argmax", "expected")
+SOLVERS = ("lbfgs", "gd", "none")
+
+
+class Extraction(eqx.Module):
+    """An extracted depth map with its final cost c(d) and the number of solver steps taken."""
+
+    depth: Float[Array, "H W"]
+    cost: Float[Array, ""]
+    steps: Int[Array, ""]
+
+
+def argmax_depth(probabilities: Float[Array, "H W K"], config: FusionConfig) -> Float[Array, "H W"]:
+    """The depth of each ray's most probable bin."""
+    return bin_depths(config)[jnp.argmax(probabilities, axis=-1)]
+
+
+def expected_depth(probabilities: Float[Array, "H W K"], config: FusionConfig) -> Float[Array, "H W"]:
+    """E[d] = sum_k p_k d_k (the paper's initialisation for the photometric-only volume)."""
+    p = probabilities / jnp.sum(probabilities, axis=-1, keepdims=True)
+    return jnp.sum(p * bin_depths(config), axis=-1)
+
+
+def initial_depth(probabilities: Float[Array, "H W K"], config: FusionConfig, init: Init) -> Float[Array, "H W"]:
+    """The optimiser's starting point: ``argmax_depth`` or ``expected_depth``."""
+    if init == "argmax":
+        return argmax_depth(probabilities, config)
+    if init == "expected":
+        return expected_depth(probabilities, config)
+    raise ValueError(f"init: got {init!r}, need one of {INITS}")
+
+
+def _check_choice(value, name, choices):
+    if value not in choices:
+        raise ValueError(f"{name}: got {value!r}, need one of {choices}")
+
+
+def extraction_cost(
+    depth: Float[Array, "H W"],
+    log_probabilities: Float[Array, "H W K"],
+    normals: Float[Array, "H W 3"],
+    boundaries: Float[Array, "H W"],
+    rays: Float[Array, "H W 3"],
+    config: FusionConfig,
+    regulariser: Regulariser,
+) -> Float[Array, ""]:
+    """c(d) = -sum_i log f_i(d_i) + lambda c_reg(d)."""
+    cost = -jnp.sum(kde_log_pdf_from_log(log_probabilities, depth, config))
+    if regulariser == "normals":
+        cost = cost + config.lambda_normal * normal_cost(depth, normals, boundaries, rays, config)
+    elif regulariser == "tv":
+        cost = cost + config.lambda_tv * tv_cost(depth)
+    return cost
+
+
+def preconditioner(
+    depth0: Float[Array, "H W"],
+    normals: Float[Array, "H W 3"],
+    boundaries: Float[Array, "H W"],
+    rays: Float[Array, "H W 3"],
+    config: FusionConfig,
+    regulariser: Regulariser,
+) -> Float[Array, "H W"]:
+    """D = 1 / sigma^2 + lambda diag(H_reg): a positive per-pixel curvature scale of c at ``depth0``."""
+    diag = jnp.full(depth0.shape, 1.0 / config.kde_sigma**2, depth0.dtype)
+    if regulariser == "normals":
+        diag = diag + config.lambda_normal * normal_cost_diagonal(normals, boundaries, rays, config)
+    elif regulariser == "tv":
+        diag = diag + config.lambda_tv * tv_cost_diagonal(depth0)
+    return jax.lax.stop_gradient(diag)
+
+
+def extract_depth(
+    probabilities: Float[Array, "H W K"],
+    normals: Float[Array, "H W 3"],
+    boundaries: Float[Array, "H W"],
+    intrinsics: Intrinsics,
+    config: FusionConfig,
+    *,
+    regulariser: Regulariser = "normals",
+    init: Init = "argmax",
+    solver: Solver = "lbfgs",
+) -> Extraction:
+    """Extract a depth map from a probability volume by minimising c(d) (see module docstring)."""
+    _check_choice(regulariser, "regulariser", REGULARISERS)
+    _check_choice(init, "init", INITS)
+    _check_choice(solver, "solver", SOLVERS)
+    h, w, _ = probabilities.shape
+    rays = intrinsics.rays(h, w)
+    log_p = safe_log(probabilities, config)
+    # The start point is a discrete choice (argmax) or a weighted mean: no useful gradient through it.
+    d0 = jax.lax.stop_gradient(initial_depth(probabilities, config, init))
+
+    def cost(depth):
+        return extraction_cost(depth, log_p, normals, boundaries, rays, config, regulariser)
+
+    if solver == "none":
+        return Extraction(d0, cost(d0), jnp.asarray(0, jnp.int32))
+
+    diag = preconditioner(d0, normals, boundaries, rays, config, regulariser)
+
+    if solver == "gd":
+        eta = config.gd_step_size_tv if regulariser == "tv" else config.gd_step_size
+        grad = jax.grad(cost)
+
+        def step(_, d):
+            return d - eta * grad(d) / diag
+
+        depth = jax.lax.fori_loop(0, config.gd_steps, step, d0)
+        return Extraction(depth, cost(depth), jnp.asarray(config.gd_steps, jnp.int32))
+
+    scale = jax.lax.rsqrt(diag)
+    shapes = pyramid_shapes(h, w)
+
+    def cost_z(z, args):
+        log_p_, normals_, boundaries_, rays_, d0_, scale_ = args
+        depth_ = d0_ + scale_ * from_pyramid(z, (h, w))
+        return extraction_cost(depth_, log_p_, normals_, boundaries_, rays_, config, regulariser)
+
+    sol = optx.minimise(
+        cost_z,
+        optx.LBFGS(rtol=config.solver_rtol, atol=config.solver_atol),
+        tuple(jnp.zeros(shape, d0.dtype) for shape in shapes),
+        args=(log_p, normals, boundaries, rays, d0, scale),
+        max_steps=config.solver_max_steps,
+        throw=False,
+        adjoint=optx.ImplicitAdjoint(linear_solver=lx.CG(rtol=1e-6, atol=1e-6, max_steps=1000)),
+        tags=frozenset({lx.symmetric_tag, lx.positive_semidefinite_tag}),
+    )
+    depth = d0 + scale * from_pyramid(sol.value, (h, w))
+    return Extraction(depth, cost(depth), sol.stats["num_steps"].astype(jnp.int32))
+
+
+def pyramid_shapes(height: int, width: int, coarsest: int = 3) -> list[tuple[int, int]]:
+    """Level shapes of the hierarchical basis: full resolution, then halving while both sides >= coarsest."""
+    shapes = [(height, width)]
+    while min(shapes[-1]) // 2 >= coarsest:
+        shapes.append((shapes[-1][0] // 2, shapes[-1][1] // 2))
+    return shapes
+
+
+def from_pyramid(levels, shape: tuple[int, int]) -> Float[Array, "H W"]:
+    """sum_l upsample_l(z_l): a hierarchical-basis change of variables (Szeliski 1990).
+
+    The normal term behaves like a 2D Laplacian, whose condition number grows with the image size; in
+    the hierarchical basis it grows only like log^2, so L-BFGS needs a few tens of steps, not thousands.
+    """
+    total = levels[0]
+    for z in levels[1:]:
+        total = total + jax.image.resize(z, shape, "linear")
+    return total

@@ -1,0 +1,32 @@
+"""Fusion of probability volumes: p(k | u) proportional to p_KF(k | u) p_RF(k | u), renormalised per ray.
+
+Computed in log space, with each factor floored at ``config.probability_floor`` before the log, so a
+volume never holds NaN, a negative value or an all-zero ray (the softmax keeps the largest bin >= 1/K).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._config import FusionConfig
+
+
+def safe_log(probabilities: Float[Array, "*shape"], config: FusionConfig) -> Float[Array, "*shape"]:
+    """log(max(p, floor)): the log of a probability that can never be -inf."""
+    return jnp.log(jnp.maximum(probabilities, config.probability_floor))
+
+
+def fuse_log_likelihood(
+    probabilities: Float[Array, "H W K"], log_likelihood: Float[Array, "H W K"], config: FusionConfig
+) -> Float[Array, "H W K"]:
+    """softmax_k(log p_k + log l_k): multiply a (log) likelihood into a volume and renormalise."""
+    return jax.nn.softmax(safe_log(probabilities, config) + log_likelihood, axis=-1)
+
+
+def fuse(
+    probabilities_a: Float[Array, "H W K"], probabilities_b: Float[Array, "H W K"], config: FusionConfig
+) -> Float[Array, "H W K"]:
+    """p proportional to p_a p_b per ray (commutative; a uniform operand changes nothing)."""
+    return fuse_log_likelihood(probabilities_a, safe_log(probabilities_b, config), config)

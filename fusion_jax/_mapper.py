@@ -1,0 +1,165 @@
+"""The incremental mapper as pure functions over an explicit state pytree.
+
+    state = init_keyframe(image, pose, prior, config)             # the volume starts as the prior
+    state = add_frame(state, image, pose, intrinsics, config)     # fuse one reference frame
+    inlier_fraction(state, image, pose, intrinsics, config)       # keyframe policy input
+    state = init_keyframe(..., previous=state, intrinsics=K)      # new keyframe: prior x warped volume
+    extract(state, intrinsics, config)                            # depth map
+
+Poses are camera-to-world, as a ``jaxlie.SE3`` or a 4x4 matrix. Every function is jit-compiled (the
+config is static) and differentiable in the images, poses and prior.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+
+import jax.numpy as jnp
+import jaxlie
+from jaxtyping import Array, Float, Int
+
+from ._camera import Intrinsics, relative_pose
+from ._checks import check_array
+from ._config import FusionConfig
+from ._extraction import Extraction, Init, Regulariser, Solver, argmax_depth, extract_depth
+from ._fusion import fuse, fuse_log_likelihood
+from ._image import normalise_image
+from ._occupancy import warp_distribution
+from ._photometric import patch_ssd, photometric_cost_volume, photometric_log_likelihood
+from ._prior import Prior
+
+
+class KeyframeState(eqx.Module):
+    """One keyframe: its image and pose, its probability volume, its prior and how many frames it fused."""
+
+    image: Float[Array, "H W 3"]
+    world_from_keyframe: jaxlie.SE3
+    probabilities: Float[Array, "H W K"]
+    prior: Prior
+    frames_fused: Int[Array, ""]
+
+
+def as_pose(pose, name: str = "pose") -> jaxlie.SE3:
+    """Accept a ``jaxlie.SE3`` or a (4, 4) camera-to-world matrix (checked: shape, finite values)."""
+    if isinstance(pose, jaxlie.SE3):
+        check_array(pose.wxyz_xyz, f"{name}.wxyz_xyz", shape=(7,), finite=True)
+        return pose
+    return jaxlie.SE3.from_matrix(check_array(pose, name, shape=(4, 4), finite=True))
+
+
+def _check_image(image, name: str, config: FusionConfig):
+    return check_array(image, name, shape=(config.height, config.width, 3))
+
+
+def _check_prior(prior: Prior, config: FusionConfig) -> Prior:
+    check_array(prior.probabilities, "prior.probabilities", shape=(config.height, config.width, config.num_bins))
+    return prior
+
+
+@eqx.filter_jit
+def _init_keyframe(image, pose, prior, config, previous, intrinsics):
+    probabilities = prior.probabilities / jnp.sum(prior.probabilities, axis=-1, keepdims=True)
+    if previous is not None:
+        old_from_new = relative_pose(pose, previous.world_from_keyframe)
+        warped = warp_distribution(previous.probabilities, intrinsics, old_from_new, config)
+        probabilities = fuse(probabilities, warped, config)
+    return KeyframeState(image, pose, probabilities, prior, jnp.asarray(0, jnp.int32))
+
+
+def init_keyframe(
+    image: Float[Array, "H W 3"],
+    world_from_camera,
+    prior: Prior,
+    config: FusionConfig,
+    *,
+    previous: KeyframeState | None = None,
+    intrinsics: Intrinsics | None = None,
+) -> KeyframeState:
+    """A new keyframe: the prior, fused with the previous keyframe's warped volume when one is given."""
+    image = _check_image(image, "image", config)
+    pose = as_pose(world_from_camera, "world_from_camera")
+    prior = _check_prior(prior, config)
+    if previous is not None and intrinsics is None:
+        raise ValueError("intrinsics: needed to warp the previous keyframe's volume, got None")
+    return _init_keyframe(image, pose, prior, config, previous, intrinsics)
+
+
+@eqx.filter_jit
+def _add_frame(state, image, pose, intrinsics, config):
+    reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
+    ssd, valid = photometric_cost_volume(state.image, image, intrinsics, reference_from_keyframe, config)
+    log_likelihood = photometric_log_likelihood(ssd, valid, config)
+    probabilities = fuse_log_likelihood(state.probabilities, log_likelihood, config)
+    return eqx.tree_at(
+        lambda s: (s.probabilities, s.frames_fused), state, (probabilities, state.frames_fused + 1)
+    )
+
+
+def add_frame(
+    state: KeyframeState, image: Float[Array, "H W 3"], world_from_camera, intrinsics: Intrinsics, config: FusionConfig
+) -> KeyframeState:
+    """Fuse one reference frame's photometric likelihood into the keyframe volume."""
+    image = _check_image(image, "image", config)
+    pose = as_pose(world_from_camera, "world_from_camera")
+    return _add_frame(state, image, pose, intrinsics, config)
+
+
+@eqx.filter_jit
+def _inlier_fraction(state, image, pose, intrinsics, config):
+    reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
+    depth = argmax_depth(state.probabilities, config)
+    ssd, ok = patch_ssd(
+        normalise_image(state.image), normalise_image(image), depth, intrinsics, reference_from_keyframe
+    )
+    return jnp.mean(ok & (ssd < config.inlier_ssd))
+
+
+def inlier_fraction(
+    state: KeyframeState, image: Float[Array, "H W 3"], world_from_camera, intrinsics: Intrinsics, config: FusionConfig
+) -> Float[Array, ""]:
+    """Fraction of keyframe pixels that are inliers in this frame.
+
+    A pixel is an inlier when its current (argmax) depth projects inside the frame, in front of the
+    camera, with 3x3 SSD of normalised intensities below ``config.inlier_ssd``.
+    """
+    image = _check_image(image, "image", config)
+    pose = as_pose(world_from_camera, "world_from_camera")
+    return _inlier_fraction(state, image, pose, intrinsics, config)
+
+
+def needs_new_keyframe(fraction, config: FusionConfig) -> bool:
+    """The keyframe policy: a new keyframe once the inlier fraction drops below the threshold."""
+    return bool(fraction < config.keyframe_inlier_fraction)
+
+
+@eqx.filter_jit
+def extract(
+    state: KeyframeState,
+    intrinsics: Intrinsics,
+    config: FusionConfig,
+    regulariser: Regulariser = "normals",
+    init: Init = "argmax",
+    solver: Solver = "lbfgs",
+) -> Extraction:
+    """The keyframe's depth map (see ``extract_depth``), regularised with the prior's normals/boundaries."""
+    return extract_depth(
+        state.probabilities,
+        state.prior.normals,
+        state.prior.boundaries,
+        intrinsics,
+        config,
+        regulariser=regulariser,
+        init=init,
+        solver=solver,
+    )
+
+
+__all__ = [
+    "KeyframeState",
+    "add_frame",
+    "as_pose",
+    "extract",
+    "inlier_fraction",
+    "init_keyframe",
+    "needs_new_keyframe",
+]

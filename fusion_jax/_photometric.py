@@ -1,0 +1,106 @@
+"""DTAM-style photometric likelihood of each depth bin, for one reference frame.
+
+For keyframe pixel u and bin depth d_k, the keyframe point X = d_k K^-1 [u, 1] is moved into the
+reference camera (X_r = T_rk X) and projected; the normalised reference image is sampled there
+(bilinear) and compared with the normalised keyframe image, and the squared differences are summed
+over the 3x3 patch around u (each patch pixel warped along its own ray at the same depth d_k):
+
+    SSD_k(u) = 9 / n(u) * sum_{v in 3x3(u), valid} || I_r(pi(T_rk d_k K^-1 v)) - I_k(v) ||^2
+
+A sample is valid when it lands inside the reference image and in front of its camera; n(u) counts the
+valid patch samples, and the centre sample must be valid for SSD_k(u) to count.
+
+The per-ray probability is a softmax of the negative error: p_RF(k | u) = softmax_k(-SSD_k / T). The
+paper "scales the negative of the squared error so that it sums to one over the ray"; a softmax is the
+map that keeps every bin positive (so fusion can never zero a ray) and is the likelihood of a Gaussian
+photometric noise model with variance T / 2. Invalid bins get the ray's log-mean likelihood over its
+valid bins (neither favoured nor ruled out), and a ray with no valid bin gets the uniform factor.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import jaxlie
+from jaxtyping import Array, Bool, Float
+
+from ._bins import bin_depths
+from ._camera import Intrinsics
+from ._config import FusionConfig
+from ._image import bilinear_taps, box_sum_3x3, normalise_image
+
+# A finite stand-in for -inf so masked logsumexp stays differentiable (no inf - inf in the backward pass).
+_NEG = -1e30
+
+
+def warp_coordinates(
+    depth: Float[Array, "H W *D"], intrinsics: Intrinsics, reference_from_keyframe: jaxlie.SE3
+) -> tuple[Float[Array, "H W *D"], Float[Array, "H W *D"], Float[Array, "H W *D"]]:
+    """(u, v, z): where each keyframe pixel at each of its depth hypotheses lands in the reference image,
+    and its depth there (z <= 0: behind the camera, u and v meaningless). ``depth`` is (H, W) or (H, W, D)."""
+    h, w = depth.shape[:2]
+    rays = intrinsics.rays(h, w)
+    rotation = reference_from_keyframe.rotation().as_matrix()
+    t = reference_from_keyframe.translation()
+    extra = (None,) * (depth.ndim - 2)
+    # R K^-1 u per pixel, then X_r = d R K^-1 u + t per hypothesis: explicit broadcasting, because a
+    # (..., 3) @ (3, 3) matmul with a tiny contraction is slow on XLA:CPU.
+    rotated = [sum(rays[..., j] * rotation[i, j] for j in range(3))[(...,) + extra] for i in range(3)]
+    x, y, z = (depth * rotated[i] + t[i] for i in range(3))
+    safe_z = jnp.where(z > 1e-6, z, 1e-6)
+    return intrinsics.fx * x / safe_z + intrinsics.cx, intrinsics.fy * y / safe_z + intrinsics.cy, z
+
+
+def patch_ssd(
+    keyframe_normalised: Float[Array, "H W C"],
+    reference_normalised: Float[Array, "H W C"],
+    depth: Float[Array, "H W *D"],
+    intrinsics: Intrinsics,
+    reference_from_keyframe: jaxlie.SE3,
+) -> tuple[Float[Array, "H W *D"], Bool[Array, "H W *D"]]:
+    """3x3 SSD between the keyframe and the reference warped at each depth hypothesis, and its validity."""
+    h, w, channels = keyframe_normalised.shape
+    u, v, z = warp_coordinates(depth, intrinsics, reference_from_keyframe)
+    taps = bilinear_taps(u, v, h, w)
+    ok = (z > 1e-6) & taps.valid
+    extra = (None,) * (depth.ndim - 2)
+    squared = sum(
+        (taps.sample(reference_normalised[..., c]) - keyframe_normalised[(..., c) + extra]) ** 2
+        for c in range(channels)
+    )
+    squared = jnp.where(ok, squared, 0.0)
+    count = box_sum_3x3(ok.astype(squared.dtype))
+    ssd = box_sum_3x3(squared) * 9.0 / jnp.maximum(count, 1.0)
+    return ssd, ok
+
+
+def photometric_cost_volume(
+    keyframe_image: Float[Array, "H W C"],
+    reference_image: Float[Array, "H W C"],
+    intrinsics: Intrinsics,
+    reference_from_keyframe: jaxlie.SE3,
+    config: FusionConfig,
+) -> tuple[Float[Array, "H W K"], Bool[Array, "H W K"]]:
+    """SSD_k(u) for every keyframe pixel and bin midpoint depth, with its validity mask.
+
+    Computed for all pixels and bins at once in (H, W, K) layout (vectorised over pixels and bins;
+    building planes with vmap and transposing costs more than the whole warp on CPU)."""
+    kf = normalise_image(keyframe_image)
+    ref = normalise_image(reference_image)
+    h, w = kf.shape[:2]
+    depth = jnp.broadcast_to(bin_depths(config).astype(kf.dtype), (h, w, config.num_bins))
+    return patch_ssd(kf, ref, depth, intrinsics, reference_from_keyframe)
+
+
+def photometric_log_likelihood(
+    ssd: Float[Array, "H W K"], valid: Bool[Array, "H W K"], config: FusionConfig
+) -> Float[Array, "H W K"]:
+    """log p_RF = log softmax_k(-SSD_k / T), with the neutral factor for invalid bins and rays."""
+    logits = -ssd / config.photometric_temperature
+    count = jnp.sum(valid, axis=-1, keepdims=True)
+    log_mean = jax.nn.logsumexp(jnp.where(valid, logits, _NEG), axis=-1, keepdims=True) - jnp.log(
+        jnp.maximum(count, 1)
+    )
+    logits = jnp.where(valid, logits, log_mean)
+    logits = jnp.where(count > 0, logits, 0.0)
+    return jax.nn.log_softmax(logits, axis=-1)

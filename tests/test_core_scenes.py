@@ -1,0 +1,173 @@
+"""Analytic scenes: planes seen from known poses, depth extraction, gradients, bad input."""
+
+import jax
+import jax.numpy as jnp
+import jaxlie
+import numpy as np
+import pytest
+
+import fusion_jax as fj
+from _scenes import Plane, intrinsics_for, look_pose, small_config
+
+POSES = [look_pose([0, 0, 0]), look_pose([0.12, 0.0, 0.0]), look_pose([-0.06, 0.09, 0.03], (1.5, 2.0, 0.0))]
+
+
+def fused_volume(plane, cfg, k, prior=None):
+    images = [plane.render(p, k, cfg.height, cfg.width)[0] for p in POSES]
+    state = fj.init_keyframe(images[0], POSES[0], prior or fj.uniform_prior(cfg), cfg)
+    for image, pose in zip(images[1:], POSES[1:], strict=True):
+        state = fj.add_frame(state, image, pose, k, cfg)
+    return state
+
+
+@pytest.mark.parametrize(
+    "normal, offset", [([0, 0, -1], -2.0), ([0.35, 0.25, -1.0], -2.2), ([0.0, -0.6, -1.0], -1.2)]
+)
+def test_photometric_argmax_within_one_bin_of_truth(normal, offset):
+    cfg = small_config(96, 72)
+    k = intrinsics_for(96, 72)
+    plane = Plane(normal, offset)
+    _, depth, _ = plane.render(POSES[0], k, 72, 96)
+    state = fused_volume(plane, cfg, k)
+    est = np.asarray(jnp.argmax(state.probabilities, -1))
+    true = np.asarray(fj.depth_to_bin(jnp.asarray(depth), cfg))
+    inner = (slice(4, -4), slice(4, -4))  # away from the border, where the other views see the pixel
+    assert np.mean(np.abs(est - true)[inner] <= 1) > 0.95
+    # A wrong pose (identity) explains the images much worse.
+    wrong = fj.init_keyframe(plane.render(POSES[0], k, 72, 96)[0], POSES[0], fj.uniform_prior(cfg), cfg)
+    wrong = fj.add_frame(wrong, plane.render(POSES[1], k, 72, 96)[0], np.eye(4), k, cfg)
+    est_wrong = np.asarray(jnp.argmax(wrong.probabilities, -1))
+    assert np.mean(np.abs(est_wrong - true)[inner] <= 1) < 0.5
+
+
+@pytest.fixture(scope="module")
+def tilted():
+    cfg = small_config(64, 48)
+    k = intrinsics_for(64, 48)
+    plane = Plane([0.4, 0.3, -1.0], -2.0, seed=3)
+    _, depth, normals = plane.render(POSES[0], k, 48, 64)
+    state = fused_volume(plane, cfg, k)
+    prior = fj.Prior(state.probabilities, jnp.asarray(normals), jnp.zeros((48, 64)))
+    state = fj.KeyframeState(state.image, state.world_from_keyframe, state.probabilities, prior, state.frames_fused)
+    return cfg, k, jnp.asarray(depth), state
+
+
+def l1_rel(d, truth):
+    return float(jnp.mean(jnp.abs(d - truth) / truth))
+
+
+def test_extraction_with_normals_beats_argmax_and_gd(tilted):
+    cfg, k, truth, state = tilted
+    none = fj.extract(state, k, cfg, "normals", "argmax", "none")
+    gd = fj.extract(state, k, cfg, "normals", "argmax", "gd")
+    lbfgs = fj.extract(state, k, cfg, "normals", "argmax", "lbfgs")
+    assert l1_rel(lbfgs.depth, truth) < 0.5 * l1_rel(none.depth, truth)
+    assert float(lbfgs.cost) <= float(gd.cost) <= float(none.cost)
+    assert 0 < int(lbfgs.steps) <= cfg.solver_max_steps
+    for regulariser in ("none", "tv"):
+        for init in ("argmax", "expected"):
+            e = fj.extract(state, k, cfg, regulariser, init, "lbfgs")
+            ref = fj.extract(state, k, cfg, regulariser, init, "gd")
+            assert np.all(np.isfinite(np.asarray(e.depth)))
+            assert float(e.cost) <= float(ref.cost) + 1e-3 * abs(float(ref.cost))
+
+
+def test_smoothing_only_moves_depth_off_the_bin_grid(tilted):
+    cfg, k, truth, state = tilted
+    none = fj.extract(state, k, cfg, "none", "argmax", "none")
+    smooth = fj.extract(state, k, cfg, "none", "argmax", "lbfgs")
+    assert float(smooth.cost) < float(none.cost)
+    assert l1_rel(smooth.depth, truth) < l1_rel(none.depth, truth)
+
+
+def _fd(f, x, eps):
+    x = np.asarray(x, np.float64)
+    g = np.zeros_like(x)
+    for i in range(x.size):
+        e = np.zeros_like(x)
+        e.flat[i] = eps
+        g.flat[i] = (float(f(jnp.asarray(x + e, jnp.float32))) - float(f(jnp.asarray(x - e, jnp.float32)))) / (2 * eps)
+    return g
+
+
+def test_grad_of_fused_volume_wrt_pose_and_prior_matches_finite_differences():
+    # A depth range around the plane (1.1-2.2 m) and a loss on interior pixels: every sample of those
+    # pixels stays inside the reference image, so the loss is smooth in the pose (no validity flips).
+    cfg = small_config(24, 18, num_bins=32, min_depth=1.0, max_depth=2.5)
+    k = intrinsics_for(24, 18)
+    plane = Plane([0.2, 0.1, -1.0], -1.5, seed=5)
+    kf_img = jnp.asarray(plane.render(POSES[0], k, 18, 24)[0])
+    ref_img = jnp.asarray(plane.render(POSES[1], k, 18, 24)[0])
+    base = fj.as_pose(POSES[1])
+    rng = np.random.default_rng(0)
+    logits0 = jnp.asarray(rng.normal(size=(18, 24, 32)) * 0.5, jnp.float32)
+
+    def loss(tangent, logits):
+        prior = fj.Prior(jax.nn.softmax(logits, -1), jnp.zeros((18, 24, 3)), jnp.zeros((18, 24)))
+        state = fj.init_keyframe(kf_img, POSES[0], prior, cfg)
+        state = fj.add_frame(state, ref_img, base @ jaxlie.SE3.exp(tangent), k, cfg)
+        return jnp.mean(fj.expected_depth(state.probabilities, cfg)[5:-5, 5:-5])
+
+    t0 = jnp.zeros(6)
+    g_t, g_l = jax.grad(loss, argnums=(0, 1))(t0, logits0)
+    assert np.all(np.isfinite(np.asarray(g_t))) and np.all(np.isfinite(np.asarray(g_l)))
+    fd_t = _fd(lambda t: loss(t, logits0), t0, 1e-3)
+    np.testing.assert_allclose(np.asarray(g_t), fd_t, rtol=0.05, atol=0.02 * np.abs(fd_t).max())
+    # A few prior entries.
+    idx = [(3, 4, 10), (9, 12, 20), (15, 20, 5)]
+    for i in idx:
+        def f(x, i=i):
+            return loss(t0, logits0.at[i].set(x[0]))
+
+        fd = _fd(f, np.array([float(logits0[i])]), 1e-2)[0]
+        np.testing.assert_allclose(float(g_l[i]), fd, rtol=0.05, atol=1e-5)
+
+
+@pytest.mark.parametrize("solver", ["gd", "lbfgs"])
+def test_grad_through_extraction_matches_finite_differences(solver):
+    cfg = small_config(12, 9, num_bins=32, solver_rtol=1e-8, solver_atol=1e-8, solver_max_steps=500)
+    k = intrinsics_for(12, 9)
+    plane = Plane([0.2, 0.1, -1.0], -1.5, seed=5)
+    _, depth, normals = plane.render(POSES[0], k, 9, 12)
+    rng = np.random.default_rng(1)
+    centre = np.asarray(fj.depth_to_bin(jnp.asarray(depth), cfg))
+    logits0 = jnp.asarray(-0.5 * (np.arange(32) - centre[..., None]) ** 2 / 4 + rng.normal(size=(9, 12, 32)) * 0.1)
+
+    def loss(logits):
+        p = jax.nn.softmax(logits, -1)
+        e = fj.extract_depth(p, jnp.asarray(normals), jnp.zeros((9, 12)), k, cfg, regulariser="none", solver=solver)
+        return jnp.mean(e.depth)
+
+    g = jax.grad(loss)(logits0)
+    assert np.all(np.isfinite(np.asarray(g)))
+    for i in [(4, 6, int(centre[4, 6]) + 1), (2, 3, int(centre[2, 3]) - 1)]:
+        fd = _fd(lambda x, i=i: loss(logits0.at[i].set(x[0])), np.array([float(logits0[i])]), 2e-2)[0]
+        np.testing.assert_allclose(float(g[i]), fd, rtol=0.1, atol=1e-4)
+
+
+def test_bad_input_names_the_argument():
+    cfg = small_config(16, 12)
+    k = intrinsics_for(16, 12)
+    prior = fj.uniform_prior(cfg)
+    img = jnp.zeros((12, 16, 3))
+    with pytest.raises(ValueError, match=r"image: got shape \(12, 15, 3\), need \(12, 16, 3\)"):
+        fj.init_keyframe(jnp.zeros((12, 15, 3)), np.eye(4), prior, cfg)
+    with pytest.raises(ValueError, match="image: got dtype int32"):
+        fj.init_keyframe(jnp.zeros((12, 16, 3), jnp.int32), np.eye(4), prior, cfg)
+    with pytest.raises(ValueError, match="image: got an empty array"):
+        fj.init_keyframe(jnp.zeros((0, 16, 3)), np.eye(4), prior, cfg)
+    bad_pose = np.eye(4)
+    bad_pose[0, 3] = np.nan
+    state = fj.init_keyframe(img, np.eye(4), prior, cfg)
+    with pytest.raises(ValueError, match="world_from_camera: contains non-finite"):
+        fj.add_frame(state, img, bad_pose, k, cfg)
+    with pytest.raises(ValueError, match=r"world_from_camera: got shape \(3, 4\), need \(4, 4\)"):
+        fj.add_frame(state, img, np.eye(4)[:3], k, cfg)
+    with pytest.raises(ValueError, match=r"prior.probabilities: got shape \(12, 16, 64\), need \(12, 16, 32\)"):
+        fj.init_keyframe(img, np.eye(4), prior, small_config(16, 12, num_bins=32))
+    with pytest.raises(ValueError, match="regulariser: got 'l2'"):
+        fj.extract(state, k, cfg, "l2")
+    with pytest.raises(ValueError, match="min_depth"):
+        fj.FusionConfig(min_depth=5.0, max_depth=1.0)
+    with pytest.raises(ValueError, match="Intrinsics.fx must be a scalar"):
+        fj.Intrinsics(np.ones(2), 1.0, 0.0, 0.0)

@@ -1,0 +1,154 @@
+"""Invariants of probability volumes: fusion, photometric likelihood, KDE, occupancy and warping."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import fusion_jax as fj
+from _scenes import Plane, intrinsics_for, look_pose, small_config
+
+CFG = small_config(8, 6, num_bins=16)
+
+
+def random_volume(seed, shape=(6, 8, 16), sharpness=3.0):
+    logits = np.random.default_rng(seed).normal(size=shape) * sharpness
+    return jax.nn.softmax(jnp.asarray(logits, jnp.float32), axis=-1)
+
+
+def assert_valid_volume(p):
+    p = np.asarray(p)
+    assert np.all(np.isfinite(p)) and np.all(p >= 0)
+    np.testing.assert_allclose(p.sum(-1), 1.0, rtol=1e-5)
+    assert np.all(p.max(-1) > 0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.1, 30.0))
+def test_fusing_uniform_changes_nothing_and_fusion_commutes(seed, sharpness):
+    a = random_volume(seed, sharpness=sharpness)
+    b = random_volume(seed + 1, sharpness=sharpness)
+    uniform = jnp.full_like(a, 1.0 / a.shape[-1])
+    np.testing.assert_allclose(np.asarray(fj.fuse(a, uniform, CFG)), np.asarray(a), atol=1e-6)
+    ab, ba = fj.fuse(a, b, CFG), fj.fuse(b, a, CFG)
+    np.testing.assert_allclose(np.asarray(ab), np.asarray(ba), atol=1e-7)
+    assert_valid_volume(ab)
+
+
+def test_fusion_of_disjoint_rays_is_never_zero_or_nan():
+    a = jnp.zeros((6, 8, 16)).at[..., 0].set(1.0)
+    b = jnp.zeros((6, 8, 16)).at[..., 15].set(1.0)
+    assert_valid_volume(fj.fuse(a, b, CFG))
+
+
+def test_photometric_likelihood_neutral_for_invalid():
+    rng = np.random.default_rng(0)
+    ssd = jnp.asarray(rng.uniform(0, 50, size=(6, 8, 16)), jnp.float32)
+    valid = jnp.asarray(rng.uniform(size=(6, 8, 16)) > 0.3)
+    valid = valid.at[0, 0].set(False)  # a ray with no valid sample
+    logp = fj.photometric_log_likelihood(ssd, valid, CFG)
+    p = np.exp(np.asarray(logp))
+    assert_valid_volume(p)
+    np.testing.assert_allclose(p[0, 0], 1.0 / 16, rtol=1e-5)
+    # A lower SSD among valid bins means a higher probability.
+    v = np.asarray(valid[1, 1])
+    s = np.asarray(ssd[1, 1])
+    i, j = np.argmin(np.where(v, s, np.inf)), np.argmax(np.where(v, s, -np.inf))
+    assert p[1, 1, i] > p[1, 1, j]
+
+
+def test_kde_integrates_to_one_and_peaks_at_concentrated_bin():
+    cfg = fj.FusionConfig(width=8, height=6)
+    p = random_volume(3, shape=(2, 3, 64))
+    d = jnp.linspace(-1.0, 14.0, 6001)
+    dens = jax.vmap(lambda x: fj.kde_pdf(p, jnp.full((2, 3), x), cfg))(d)
+    integral = np.trapezoid(np.asarray(dens), np.asarray(d), axis=0)
+    np.testing.assert_allclose(integral, 1.0, atol=1e-3)
+    onehot = jnp.zeros((1, 1, 64)).at[0, 0, 40].set(1.0)
+    grid = fj.bin_depths(cfg)
+    vals = jax.vmap(lambda x: fj.kde_pdf(onehot, jnp.full((1, 1), x), cfg)[0, 0])(grid)
+    assert int(jnp.argmax(vals)) == 40
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(2, 64), st.data())
+def test_onehot_distribution_occupancy_round_trip(num_bins, data):
+    cfg = fj.FusionConfig(width=8, height=6, num_bins=num_bins)
+    k = data.draw(st.integers(0, num_bins - 1))
+    p = jnp.zeros((1, 1, num_bins)).at[..., k].set(1.0)
+    occ = fj.distribution_to_occupancy(p)
+    # Free before the surface, occupied at it, unknown (1/2) behind it.
+    expected = np.where(np.arange(num_bins) < k, 0.0, np.where(np.arange(num_bins) == k, 1.0, 0.5))
+    np.testing.assert_allclose(np.asarray(occ[0, 0]), expected, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(fj.occupancy_to_distribution(occ, cfg)), np.asarray(p), atol=1e-6)
+
+
+def test_occupancy_of_spread_distribution_matches_marginal():
+    p = random_volume(5, shape=(3, 4, 16), sharpness=1.0)
+    occ = np.asarray(fj.distribution_to_occupancy(p))
+    pn = np.asarray(p)
+    for k in (0, 5, 15):
+        # p(S_k = 1) = sum_j p_j p(S_k | j): 1 for j = k, 1/2 for j < k.
+        np.testing.assert_allclose(occ[..., k], pn[..., k] + 0.5 * pn[..., :k].sum(-1), rtol=1e-5)
+    back = fj.occupancy_to_distribution(jnp.asarray(occ), CFG)
+    assert_valid_volume(back)
+
+
+def test_identity_warp_reproduces_occupancy_and_volume():
+    cfg = small_config(16, 12, num_bins=32)
+    k = intrinsics_for(16, 12)
+    occ = fj.distribution_to_occupancy(random_volume(7, shape=(12, 16, 32)))
+    warped = fj.warp_occupancy(occ, k, fj.as_pose(np.eye(4)), cfg)
+    np.testing.assert_allclose(np.asarray(warped), np.asarray(occ), atol=1e-5)
+    bins = np.random.default_rng(1).integers(0, 32, size=(12, 16))
+    p = jax.nn.one_hot(bins, 32)
+    np.testing.assert_allclose(np.asarray(fj.warp_distribution(p, k, fj.as_pose(np.eye(4)), cfg)), p, atol=1e-5)
+
+
+def test_warp_of_a_plane_moves_its_depth_consistently():
+    """A one-hot volume of a plane at 2 m, seen from a camera 0.3 m closer, peaks at ~1.7 m."""
+    cfg = small_config(32, 24)
+    k = intrinsics_for(32, 24)
+    p = jax.nn.one_hot(jnp.full((24, 32), int(fj.depth_to_bin(2.0, cfg))), 64)
+    new_pose = look_pose([0, 0, 0.3])
+    old_from_new = fj.relative_pose(fj.as_pose(new_pose), fj.as_pose(np.eye(4)))
+    warped = fj.warp_distribution(p, k, old_from_new, cfg)
+    assert_valid_volume(warped)
+    centre = np.asarray(fj.argmax_depth(warped, cfg))[8:16, 10:22]
+    true = float(fj.bin_depths(cfg)[int(fj.depth_to_bin(2.0, cfg))]) - 0.3
+    assert np.all(np.abs(centre - true) / true < 0.08)
+    # Space outside the old view is unknown: a ray whose voxels are all unknown is near uniform.
+    far = fj.warp_occupancy(fj.distribution_to_occupancy(p), k, fj.as_pose(look_pose([50, 0, 0])), cfg)
+    np.testing.assert_allclose(np.asarray(far), cfg.unknown_occupancy)
+
+
+def test_normal_term_zero_on_plane_with_matching_normals():
+    cfg = small_config(32, 24)
+    k = intrinsics_for(32, 24)
+    plane = Plane([0.3, -0.2, -1.0], -2.5)
+    _, depth, normals = plane.render(np.eye(4), k, 24, 32)
+    rays = k.rays(24, 32)
+    cost = fj.normal_cost(jnp.asarray(depth), jnp.asarray(normals), jnp.zeros((24, 32)), rays, cfg)
+    assert float(cost) < 1e-9
+    bumped = jnp.asarray(depth).at[10, 10].add(0.05)
+    assert float(fj.normal_cost(bumped, jnp.asarray(normals), jnp.zeros((24, 32)), rays, cfg)) > 1e-4
+    # ... and the boundary mask removes exactly the terms of masked pixels.
+    b = jnp.zeros((24, 32)).at[10, 10].set(1.0).at[9, 10].set(1.0).at[10, 9].set(1.0)
+    assert float(fj.normal_cost(bumped, jnp.asarray(normals), b, rays, cfg)) < 1e-9
+
+
+@pytest.mark.parametrize("sharpness", [0.5, 5.0, 50.0])
+def test_photometric_update_keeps_volume_valid(sharpness):
+    cfg = small_config(32, 24)
+    k = intrinsics_for(32, 24)
+    rng = np.random.default_rng(0)
+    img = jnp.asarray(rng.uniform(size=(24, 32, 3)), jnp.float32)
+    prior = fj.Prior(random_volume(1, (24, 32, 64), sharpness), jnp.zeros((24, 32, 3)), jnp.zeros((24, 32)))
+    state = fj.init_keyframe(img, np.eye(4), prior, cfg)
+    # A far pose: most samples land outside the image; a flat image: zero variance.
+    for pose, ref in [(look_pose([0.05, 0, 0]), img), (look_pose([40, 0, 0]), img), (np.eye(4), img * 0 + 0.5)]:
+        state = fj.add_frame(state, ref, pose, k, cfg)
+        assert_valid_volume(state.probabilities)
+    assert int(state.frames_fused) == 3
