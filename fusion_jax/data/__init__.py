@@ -1,0 +1,45 @@
+"""Dataset readers and the synthetic sequence generator (I/O lives here, not in the core).
+
+Every reader returns a ``Sequence`` of ``Frame`` at ``config.width x config.height`` (default 256x192):
+colour resized with INTER_AREA, depth with the nearest *valid* source sample of each target pixel's
+footprint (no averaging across edges; see ``_io.py``), intrinsics scaled with ``Intrinsics.scaled``.
+Bad input raises ``DataError`` with a one-line message naming the file or value.
+"""
+
+from ._download import TUM_SEQUENCES, TumSequence, resolve_tum_sequence
+from ._frame import DataError, Frame, Sequence
+from ._scannet import load_scannet
+from ._sevenscenes import load_sevenscenes
+from ._synthetic import DEFAULT_EVAL_SEED, write_synthetic_sequence
+from ._targets import boundaries_from_depth, normals_from_depth
+from ._tum import (
+    TUM_CALIBRATIONS,
+    associate,
+    calibration_for,
+    interpolate_pose,
+    load_tum,
+    read_groundtruth,
+    read_tum_list,
+)
+
+__all__ = [
+    "DEFAULT_EVAL_SEED",
+    "TUM_CALIBRATIONS",
+    "TUM_SEQUENCES",
+    "DataError",
+    "Frame",
+    "Sequence",
+    "TumSequence",
+    "associate",
+    "boundaries_from_depth",
+    "calibration_for",
+    "interpolate_pose",
+    "load_scannet",
+    "load_sevenscenes",
+    "load_tum",
+    "normals_from_depth",
+    "read_groundtruth",
+    "read_tum_list",
+    "resolve_tum_sequence",
+    "write_synthetic_sequence",
+]

@@ -1,0 +1,438 @@
+"""Deterministic synthetic indoor RGB-D sequences (numpy ray casting), written in TUM layout.
+
+A seed fixes everything: a room (floor, four walls, ceiling), furniture-like boxes (axis-aligned and rotated
+about the vertical), thin panels at several tilts (planes at other orientations), per-surface procedural
+textures in surface coordinates (value noise, stripes, checkers; a few surfaces deliberately flat), simple
+view-independent shading (so colour is multi-view consistent, like a Lambertian scene), and a smooth camera
+path with ~0.8 m of translation and some rotation looking into the room.
+
+Output folder (read it with ``load_tum``):
+``rgb/<t>.png`` 8-bit, ``depth/<t>.png`` 16-bit z-depth x 5000 (0 = none), ``rgb.txt``, ``depth.txt``
+(depth stamps a few ms off the rgb stamps so association is exercised), ``groundtruth.txt`` (camera-to-world
+at 3x the frame rate, the frame times among the samples), ``intrinsics.txt`` (``fx fy cx cy``),
+``normals/<t>.png`` (camera-frame unit normals facing the camera, 16-bit RGB PNG of (n + 1) / 2 * 65535, file
+channel R = n.x, G = n.y, B = n.z; (0, 0, 0) = none), ``boundaries/<t>.png`` (8-bit, 255 = occlusion
+boundary, from ``boundaries_from_depth`` at full resolution) and ``scene.json`` (generator, version, seed...).
+
+``DEFAULT_EVAL_SEED`` is the embedded evaluation scene: training must never use it (train on other seeds).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ._frame import DataError
+from ._targets import boundaries_from_depth
+from ._tum import matrix_to_quat
+
+DEFAULT_EVAL_SEED = 2020  # the embedded eval scene; training must use other seeds
+VERSION = 1  # bump when the rendered output changes, so cached folders are regenerated
+FRAME_RATE = 30.0
+BASE_TIME = 1000.0
+FOCAL = 525.0  # at 640x480; scaled with the resolution
+
+_ROOM = np.array([[-2.6, 2.6], [-1.8, 4.2], [0.0, 2.7]])  # x, y, z (z up) extents in metres
+
+
+# --- procedural textures --------------------------------------------------------------------------
+
+
+def _hash(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
+    """A deterministic pseudo-random value in [0, 1) per integer lattice point (integer hash, no state)."""
+    # uint32 arithmetic wraps modulo 2^32, which is what the hash wants (and is cheaper than masking int64).
+    h = ix.astype(np.int32).view(np.uint32) * np.uint32(374761393)
+    h += iy.astype(np.int32).view(np.uint32) * np.uint32(668265263) + np.uint32(
+        (seed * 2654435761) & 0xFFFFFFFF
+    )
+    h = (h ^ (h >> np.uint32(13))) * np.uint32(1274126177)
+    h ^= h >> np.uint32(16)
+    return (h >> np.uint32(8)).astype(np.float32) * np.float32(1.0 / (1 << 24))
+
+
+def _value_noise(a: np.ndarray, b: np.ndarray, seed: int, octaves: int = 3) -> np.ndarray:
+    """Smooth multi-octave value noise in [0, 1] of surface coordinates (already scaled to lattice units)."""
+    a, b = a.astype(np.float32), b.astype(np.float32)
+    total = np.zeros_like(a)
+    amp, norm = 1.0, 0.0
+    for o in range(octaves):
+        ia, ib = np.floor(a), np.floor(b)
+        fa, fb = a - ia, b - ib
+        fa, fb = fa * fa * (3 - 2 * fa), fb * fb * (3 - 2 * fb)  # smoothstep: continuous derivative
+        s = seed * 31 + o
+        v00, v10 = _hash(ia, ib, s), _hash(ia + 1, ib, s)
+        v01, v11 = _hash(ia, ib + 1, s), _hash(ia + 1, ib + 1, s)
+        total += amp * ((v00 * (1 - fa) + v10 * fa) * (1 - fb) + (v01 * (1 - fa) + v11 * fa) * fb)
+        norm += amp
+        amp *= 0.5
+        a, b = a * np.float32(2.0) + np.float32(17.3), b * np.float32(2.0) + np.float32(5.1)
+    return total / norm
+
+
+def _texture(kind: str, a: np.ndarray, b: np.ndarray, p: dict) -> np.ndarray:
+    """Mixing weight in [0, 1] between a surface's two colours at surface coordinates (a, b) in metres."""
+    if kind == "flat":
+        return np.zeros_like(a)
+    # Stretched around 0.5 so the noise uses the whole range between the two colours.
+    noise = np.clip((_value_noise(a * p["freq"], b * p["freq"], p["seed"]) - 0.5) * 2.5 + 0.5, 0.0, 1.0)
+    if kind == "noise":
+        return noise
+    if kind == "stripes":
+        s = 0.5 + 0.5 * np.sin(2 * np.pi * (a * np.cos(p["angle"]) + b * np.sin(p["angle"])) / p["period"])
+        return 0.7 * s + 0.3 * noise
+    # checkers
+    c = ((np.floor(a / p["period"]) + np.floor(b / p["period"])) % 2).astype(np.float32)
+    return 0.75 * c + 0.25 * noise
+
+
+# --- scene ----------------------------------------------------------------------------------------
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def _rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _surface(rng: np.random.Generator, kind: str | None = None) -> dict:
+    kind = kind or str(rng.choice(["noise", "stripes", "checkers", "noise"]))
+    c0 = rng.uniform(0.35, 0.95, 3)
+    c1 = np.clip(c0 * rng.uniform(0.15, 0.45) + rng.uniform(0.0, 0.2, 3), 0, 1)  # strong contrast
+    return {
+        "kind": kind,
+        "c0": c0,
+        "c1": c1,
+        "freq": float(rng.uniform(6.0, 14.0)),  # noise lattice cells per metre (7-17 cm, finer octaves)
+        "period": float(rng.uniform(0.12, 0.35)),
+        "angle": float(rng.uniform(0, np.pi)),
+        "seed": int(rng.integers(0, 2**20)),
+    }
+
+
+def make_scene(seed: int) -> dict:
+    """The boxes of a scene: each has centre, rotation (world_from_box), half-extents, a surface per face."""
+    rng = np.random.default_rng(seed)
+    boxes = []
+    room_c = _ROOM.mean(axis=1)
+    room_e = (_ROOM[:, 1] - _ROOM[:, 0]) / 2
+    # Room: faces 0..5 = -x, +x, -y, +y, floor (-z), ceiling (+z). The ceiling and one wall are textureless.
+    room_faces = [_surface(rng) for _ in range(6)]
+    room_faces[5] = _surface(rng, "flat")
+    room_faces[int(rng.integers(0, 2))] = _surface(rng, "flat")
+    room_faces[4] = _surface(rng, "checkers")
+    boxes.append({"c": room_c, "r": np.eye(3), "e": room_e, "faces": room_faces, "inside": True})
+    # Furniture: boxes standing on the floor, some rotated about the vertical.
+    n_boxes = int(rng.integers(5, 8))
+    for k in range(n_boxes):
+        e = np.array([rng.uniform(0.15, 0.6), rng.uniform(0.15, 0.5), rng.uniform(0.2, 0.7)])
+        y = (
+            rng.uniform(0.0, 3.4) if k > 0 else rng.uniform(-0.3, 0.3)
+        )  # one near box: depths down to ~0.5-1 m
+        x = rng.uniform(-1.9, 1.9)
+        yaw = 0.0 if k % 2 == 0 else rng.uniform(-0.8, 0.8)
+        faces = [_surface(rng) for _ in range(6)]
+        if k == 1:
+            faces = [_surface(rng, "flat")] * 6  # a textureless object
+        boxes.append({"c": np.array([x, y, e[2]]), "r": _rot_z(yaw), "e": e, "faces": faces, "inside": False})
+    # Thin panels (planes) at several orientations: tilted about x then turned about z.
+    for _ in range(3):
+        tilt = rng.uniform(0.35, 1.2) * rng.choice([-1, 1])
+        r = _rot_z(rng.uniform(-1.2, 1.2)) @ _rot_x(tilt)
+        e = np.array([rng.uniform(0.3, 0.6), 0.015, rng.uniform(0.3, 0.6)])
+        c = np.array([rng.uniform(-1.8, 1.8), rng.uniform(0.5, 3.5), rng.uniform(0.6, 1.8)])
+        face = _surface(rng)
+        boxes.append({"c": c, "r": r, "e": e, "faces": [face] * 6, "inside": False})
+    light = np.array([rng.uniform(-1, 1), rng.uniform(0.5, 2.5), 2.5])
+    path = {
+        "x0": float(rng.uniform(-0.6, -0.3)),
+        "x1": float(rng.uniform(0.3, 0.6)),
+        "y": float(rng.uniform(-1.3, -1.0)),
+        "dy": float(rng.uniform(0.1, 0.35)),
+        "z": float(rng.uniform(1.2, 1.5)),
+        "dz": float(rng.uniform(0.05, 0.15)),
+        "look": np.array([rng.uniform(-0.4, 0.4), 3.0, rng.uniform(0.7, 1.0)]),
+        "sweep": float(rng.uniform(0.5, 1.0)),
+        "roll": float(rng.uniform(-0.08, 0.08)),
+    }
+    return {"boxes": boxes, "light": light, "path": path}
+
+
+def camera_pose(scene: dict, s: float) -> np.ndarray:
+    """Camera-to-world 4x4 at path parameter s in [0, 1] (x right, y down, z forward)."""
+    p = scene["path"]
+    pos = np.array(
+        [
+            p["x0"] + (p["x1"] - p["x0"]) * s,
+            p["y"] + p["dy"] * np.sin(np.pi * s),
+            p["z"] + p["dz"] * np.sin(2 * np.pi * s),
+        ]
+    )
+    # The look-at point sweeps sideways less than the camera moves: parallax plus some yaw and pitch.
+    target = p["look"] + np.array([p["sweep"] * (0.5 - s), 0.0, 0.2 * np.sin(np.pi * s)])
+    f = target - pos
+    f /= np.linalg.norm(f)
+    right = np.cross(f, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(f, right)
+    roll = p["roll"] * np.sin(np.pi * s)
+    right, down = np.cos(roll) * right + np.sin(roll) * down, -np.sin(roll) * right + np.cos(roll) * down
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, down, f, pos
+    return m
+
+
+# --- rendering ------------------------------------------------------------------------------------
+
+
+def render(scene: dict, world_from_camera: np.ndarray, width: int, height: int, intrinsics=None):
+    """Ray-cast one view: (rgb (H,W,3) float32 [0,1], z-depth (H,W) float32 m, camera-frame normals (H,W,3)).
+
+    ``intrinsics`` (fx, fy, cx, cy) defaults to fx = fy = 525 x width/640 and the image centre.
+    """
+    fx, fy, cx, cy = intrinsics or default_intrinsics(width, height)
+    rot, org = world_from_camera[:3, :3], world_from_camera[:3, 3]
+    v, u = np.meshgrid(np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64), indexing="ij")
+    # Rays with camera-frame z = 1, so the ray parameter t of a hit is its z-depth.
+    dirs_c = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1).reshape(-1, 3)
+    # (N,3) @ (3,3) matmuls are slow in numpy; explicit column sums are several times faster.
+    dirs = _apply(dirs_c, rot)
+    n = dirs.shape[0]
+    dcomp = [np.ascontiguousarray(dirs[:, k].reshape(height, width), dtype=np.float32) for k in range(3)]
+    best_t = np.full((height, width), np.inf, dtype=np.float32)
+    best_key = np.zeros((height, width), dtype=np.int64)  # 6 * box + face, face = 2 * axis + (positive side)
+    signs = np.array(list(np.ndindex(2, 2, 2))) * 2 - 1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for bi, box in enumerate(scene["boxes"]):
+            rb, e = box["r"], box["e"]
+            o = rb.T @ (org - box["c"])
+            win = (slice(None), slice(None))
+            if not box["inside"]:
+                # Only rays inside the box's projected bounding rectangle can hit it (when it is in front).
+                corners = (box["c"] + (signs * e) @ rb.T - org) @ rot  # camera frame
+                if np.all(corners[:, 2] > 1e-3):
+                    us = fx * corners[:, 0] / corners[:, 2] + cx
+                    vs = fy * corners[:, 1] / corners[:, 2] + cy
+                    u0, u1 = max(int(np.floor(us.min())), 0), min(int(np.ceil(us.max())) + 1, width)
+                    v0, v1 = max(int(np.floor(vs.min())), 0), min(int(np.ceil(vs.max())) + 1, height)
+                    if u0 >= u1 or v0 >= v1:
+                        continue
+                    win = (slice(v0, v1), slice(u0, u1))
+            dw = [c[win] for c in dcomp]
+            tn, tf, dl = [], [], []
+            for k in range(3):
+                # Ray direction in the box frame, per component (float32 arrays: fast, exact enough).
+                if np.array_equal(rb[:, k], np.eye(3)[k]):  # axis-aligned: the world component itself
+                    dk = dw[k]
+                else:
+                    dk = (
+                        dw[0] * np.float32(rb[0, k])
+                        + dw[1] * np.float32(rb[1, k])
+                        + dw[2] * np.float32(rb[2, k])
+                    )
+                inv = np.float32(1.0) / dk
+                t1 = np.float32(-e[k] - o[k]) * inv
+                t2 = np.float32(e[k] - o[k]) * inv
+                tn.append(np.minimum(t1, t2))
+                tf.append(np.maximum(t1, t2))
+                dl.append(dk)
+            if box["inside"]:
+                # Camera inside: the hit is where the ray leaves, on the face of the smallest far t.
+                t = np.minimum(np.minimum(tf[0], tf[1]), tf[2])
+                axis = np.where((tf[0] <= tf[1]) & (tf[0] <= tf[2]), 0, np.where(tf[1] <= tf[2], 1, 2))
+                positive = np.where(axis == 0, dl[0] > 0, np.where(axis == 1, dl[1] > 0, dl[2] > 0))
+            else:
+                t = np.maximum(np.maximum(tn[0], tn[1]), tn[2])
+                tfar = np.minimum(np.minimum(tf[0], tf[1]), tf[2])
+                t = np.where((t <= tfar) & (t > 1e-6), t, np.inf)
+                axis = np.where((tn[0] >= tn[1]) & (tn[0] >= tn[2]), 0, np.where(tn[1] >= tn[2], 1, 2))
+                # Entering through the + face means travelling towards -.
+                positive = np.where(axis == 0, dl[0] < 0, np.where(axis == 1, dl[1] < 0, dl[2] < 0))
+            closer = t < best_t[win]
+            best_t[win] = np.where(closer, t, best_t[win])
+            best_key[win] = np.where(closer, 6 * bi + 2 * axis + positive, best_key[win])
+    best_t, best_key = best_t.reshape(-1), best_key.reshape(-1)
+
+    best_t = best_t.astype(np.float64)
+    hit = np.isfinite(best_t)
+    pts = org + dirs * np.where(hit, best_t, 0.0)[:, None]
+    color = np.zeros((n, 3))
+    normals_c = np.zeros((n, 3))
+    light = scene["light"]
+    # Shade surface by surface: one sort groups the pixels by (box, face).
+    key = np.where(hit, best_key, -1)
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    for kk in np.unique(sorted_key):
+        if kk < 0:
+            continue
+        sel = order[np.searchsorted(sorted_key, kk, "left") : np.searchsorted(sorted_key, kk, "right")]
+        bi, fi = divmod(int(kk), 6)
+        box = scene["boxes"][bi]
+        axis, positive = fi // 2, fi % 2
+        nl = np.zeros(3)
+        nl[axis] = 1.0 if positive else -1.0
+        nw = box["r"] @ nl
+        rel = pts[sel] - box["c"]
+        a, b = (_dot(rel, box["r"][:, k]) for k in range(3) if k != axis)  # surface coordinates (m)
+        surf = box["faces"][fi]
+        wgt = _texture(surf["kind"], a, b, surf)[:, None]
+        albedo = surf["c0"] * (1 - wgt) + surf["c1"] * wgt
+        # View-independent shading from a point light (cosine and gentle falloff) plus ambient.
+        to_l = light - pts[sel]
+        dist = np.sqrt(_dot(to_l * to_l, np.ones(3)))
+        cos = np.abs(_dot(to_l, nw)) / dist  # abs: both sides of a thin panel are lit
+        shade = 0.45 + 0.55 * cos / (1 + 0.05 * dist**2)
+        color[sel] = albedo * shade[:, None]
+        nc = rot.T @ nw  # camera frame
+        # Face the camera: n . ray < 0 (flip per pixel: a thin panel is seen from either side).
+        towards = _dot(dirs_c[sel], nc) > 0
+        normals_c[sel] = np.where(towards[:, None], -nc, nc)
+    depth = np.where(hit, best_t, 0.0)
+    return (
+        np.clip(color, 0, 1).reshape(height, width, 3).astype(np.float32),
+        depth.reshape(height, width).astype(np.float32),
+        normals_c.reshape(height, width, 3).astype(np.float32),
+    )
+
+
+def _apply(x: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """x @ m.T for (N, 3) x and a 3x3 m."""
+    return np.stack([x[:, 0] * m[i, 0] + x[:, 1] * m[i, 1] + x[:, 2] * m[i, 2] for i in range(3)], axis=1)
+
+
+def _dot(x: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """x @ v for (N, 3) x and a 3-vector v."""
+    return x[:, 0] * v[0] + x[:, 1] * v[1] + x[:, 2] * v[2]
+
+
+def default_intrinsics(width: int, height: int) -> tuple[float, float, float, float]:
+    """fx = fy = 525, cx = 319.5, cy = 239.5 at 640x480, scaled (centre convention) to other sizes."""
+    s = width / 640.0
+    return (FOCAL * s, FOCAL * height / 480.0, (width - 1) / 2.0, (height - 1) / 2.0)
+
+
+# --- writing --------------------------------------------------------------------------------------
+
+
+def _scene_meta(seed: int, num_frames: int, width: int, height: int) -> dict:
+    return {
+        "generator": "fusion_jax.data.synthetic",
+        "version": VERSION,
+        "seed": seed,
+        "num_frames": num_frames,
+        "width": width,
+        "height": height,
+    }
+
+
+def _read_meta(folder: Path) -> dict | None:
+    try:
+        return json.loads((folder / "scene.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _frame_time(k: int) -> str:
+    """Timestamp string of ground-truth sample k (3 per frame; frame i is sample 3 i)."""
+    return f"{BASE_TIME + k / (3 * FRAME_RATE):.6f}"
+
+
+def _write_png(path: Path, img: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), img):
+        raise DataError(f"cannot write {path}")
+
+
+def _write_into(folder: Path, seed: int, num_frames: int, width: int, height: int) -> None:
+    scene = make_scene(seed)
+    for sub in ("rgb", "depth", "normals", "boundaries"):
+        (folder / sub).mkdir()
+    fx, fy, cx, cy = default_intrinsics(width, height)
+    (folder / "intrinsics.txt").write_text(f"{fx:.6f} {fy:.6f} {cx:.6f} {cy:.6f}\n")
+
+    def s_of(t: float) -> float:
+        return (t - BASE_TIME) / ((num_frames - 1) / FRAME_RATE) if num_frames > 1 else 0.0
+
+    gt_lines = ["# ground truth trajectory", "# synthetic (fusion_jax)", "# timestamp tx ty tz qx qy qz qw"]
+    for k in range(-1, 3 * (num_frames - 1) + 2):
+        ts = _frame_time(k)
+        m = camera_pose(scene, s_of(float(ts)))
+        q = matrix_to_quat(m[:3, :3])
+        gt_lines.append(ts + " " + " ".join(f"{x:.9f}" for x in (*m[:3, 3], *q)))
+    rgb_lines = ["# color images", "# synthetic (fusion_jax)", "# timestamp filename"]
+    depth_lines = ["# depth maps", "# synthetic (fusion_jax)", "# timestamp filename"]
+    for i in range(num_frames):
+        ts = _frame_time(3 * i)
+        dts = f"{float(ts) + (0.004 if i % 2 == 0 else -0.003):.6f}"  # a few ms off, as a real Kinect
+        rgb, depth, normals = render(scene, camera_pose(scene, s_of(float(ts))), width, height)
+        _write_png(
+            folder / "rgb" / f"{ts}.png",
+            cv2.cvtColor(np.round(rgb * 255).astype(np.uint8), cv2.COLOR_RGB2BGR),
+        )
+        raw = np.round(depth.astype(np.float64) * 5000.0)
+        raw[raw > 65535] = 0  # beyond 13.1 m cannot be stored: missing
+        _write_png(folder / "depth" / f"{dts}.png", raw.astype(np.uint16))
+        enc = np.round((normals.astype(np.float64) + 1) / 2 * 65535).astype(np.uint16)
+        enc[depth <= 0] = 0
+        _write_png(folder / "normals" / f"{ts}.png", enc[..., ::-1].copy())  # file R = n.x (cv2 writes BGR)
+        bnd = boundaries_from_depth(depth)
+        _write_png(folder / "boundaries" / f"{ts}.png", (bnd * 255).astype(np.uint8))
+        rgb_lines.append(f"{ts} rgb/{ts}.png")
+        depth_lines.append(f"{dts} depth/{dts}.png")
+    (folder / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
+    (folder / "depth.txt").write_text("\n".join(depth_lines) + "\n")
+    (folder / "groundtruth.txt").write_text("\n".join(gt_lines) + "\n")
+    # scene.json last: its presence marks a complete folder.
+    (folder / "scene.json").write_text(
+        json.dumps(_scene_meta(seed, num_frames, width, height), indent=1) + "\n"
+    )
+
+
+def write_synthetic_sequence(
+    out_dir: str | Path, *, seed: int = 0, num_frames: int = 30, width: int = 640, height: int = 480
+) -> Path:
+    """Render a synthetic sequence into ``out_dir`` (TUM layout) and return it; reuse it if already there.
+
+    Atomic: rendered into a temporary sibling folder, then renamed into place, so an interrupted run leaves
+    no half folder. An existing folder with a matching ``scene.json`` is reused; one written by this generator
+    with other parameters is replaced; any other existing folder is an error (never overwrite user data).
+    """
+    for name, val, lo in (("num_frames", num_frames, 1), ("width", width, 8), ("height", height, 8)):
+        if isinstance(val, bool) or not isinstance(val, int | np.integer) or val < lo:
+            raise DataError(f"{name} must be an int >= {lo}, got {val!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise DataError(f"seed must be a non-negative int, got {seed!r}")
+    out = Path(out_dir)
+    want = _scene_meta(int(seed), int(num_frames), int(width), int(height))
+    if out.exists():
+        meta = _read_meta(out)
+        if meta == want:
+            return out
+        if meta is None or meta.get("generator") != want["generator"]:
+            raise DataError(f"{out} exists and is not a synthetic sequence folder (no matching scene.json)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        _write_into(tmp, int(seed), int(num_frames), int(width), int(height))
+        if out.exists():  # an older or different synthetic sequence: swap it out
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            os.rename(out, old / "x")
+            shutil.rmtree(old, ignore_errors=True)
+        try:
+            os.rename(tmp, out)
+        except OSError:
+            # Someone else finished the same folder first: keep theirs if it matches.
+            if _read_meta(out) != want:
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out

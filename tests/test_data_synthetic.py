@@ -1,0 +1,185 @@
+"""Synthetic sequence generator: layout, determinism, caching, multi-view consistency, load_tum round trip."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import cv2
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fusion_jax._camera import backproject, pose_from_matrix, relative_pose
+from fusion_jax.data import (
+    DEFAULT_EVAL_SEED,
+    DataError,
+    load_tum,
+    normals_from_depth,
+    read_tum_list,
+    write_synthetic_sequence,
+)
+from fusion_jax.data._synthetic import camera_pose, make_scene, render
+
+N_FRAMES = 10
+
+
+def warp_errors(src, dst) -> tuple[float, float, float, float]:
+    """Warp src into dst with dst's depth and the poses (the core's camera conventions).
+
+    Returns the mean grey error over all pixels landing in src, over those whose warped depth agrees
+    with src's depth (not occluded), the fraction that agrees, and the error with no warp.
+    """
+    k = dst.intrinsics
+    pts = np.asarray(backproject(jnp.asarray(dst.depth), k)).reshape(-1, 3)
+    t_src_dst = relative_pose(
+        pose_from_matrix(dst.world_from_camera), pose_from_matrix(src.world_from_camera)
+    )
+    uv, z = src.intrinsics.project(t_src_dst.apply(jnp.asarray(pts)))
+    uv, z = np.asarray(uv), np.asarray(z)
+    h, w = dst.depth.shape
+    ok = (dst.depth.reshape(-1) > 0) & (z > 0) & (uv[:, 0] > 1) & (uv[:, 0] < w - 2) & (uv[:, 1] > 1)
+    ok &= uv[:, 1] < h - 2
+    mx, my = uv[:, 0].reshape(h, w).astype(np.float32), uv[:, 1].reshape(h, w).astype(np.float32)
+    src_depth = cv2.remap(src.depth, mx, my, cv2.INTER_NEAREST).reshape(-1)
+    agree = ok & (np.abs(src_depth - z) < 0.02 * z)
+    grey_src = src.image.mean(axis=-1).astype(np.float32)
+    grey_dst = dst.image.mean(axis=-1).reshape(-1)
+    err = np.abs(cv2.remap(grey_src, mx, my, cv2.INTER_LINEAR).reshape(-1) - grey_dst)
+    identity = np.abs(grey_src.reshape(-1) - grey_dst)[ok].mean()
+    return float(err[ok].mean()), float(err[agree].mean()), float(agree.sum() / ok.sum()), float(identity)
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth") / "scene"
+    t0 = time.perf_counter()
+    path = write_synthetic_sequence(out, seed=7, num_frames=N_FRAMES)
+    return path, time.perf_counter() - t0
+
+
+@pytest.fixture(scope="module")
+def loaded(written):
+    return load_tum(written[0])
+
+
+def test_layout_and_metadata(written):
+    path, seconds = written
+    # 10 frames at 640x480; 30 frames must stay well under 20 s on one core.
+    assert seconds < 10.0, seconds
+    meta = json.loads((path / "scene.json").read_text())
+    assert (meta["seed"], meta["num_frames"], meta["version"]) == (7, N_FRAMES, 1)
+    assert (path / "intrinsics.txt").read_text().split() == [
+        "525.000000",
+        "525.000000",
+        "319.500000",
+        "239.500000",
+    ]
+    rgb_t, rgb_f = read_tum_list(path / "rgb.txt")
+    dep_t, dep_f = read_tum_list(path / "depth.txt")
+    assert len(rgb_f) == len(dep_f) == N_FRAMES
+    dt = np.abs(rgb_t - dep_t)
+    assert np.all((dt > 0.001) & (dt < 0.01))  # a few ms: association is exercised
+    gt = np.loadtxt(path / "groundtruth.txt")
+    assert len(gt) > 2 * N_FRAMES and gt[0, 0] < rgb_t[0] and gt[-1, 0] > rgb_t[-1]
+    for sub in ("rgb", "depth", "normals", "boundaries"):
+        assert len(list((path / sub).iterdir())) == N_FRAMES
+    raw_n = cv2.imread(str(path / "normals" / f"{rgb_f[0].split('/')[1]}"), cv2.IMREAD_UNCHANGED)
+    assert raw_n.dtype == np.uint16 and raw_n.shape == (480, 640, 3)
+    raw_b = cv2.imread(str(path / "boundaries" / rgb_f[0].split("/")[1]), cv2.IMREAD_UNCHANGED)
+    assert raw_b.dtype == np.uint8 and set(np.unique(raw_b)) <= {0, 255} and raw_b.max() == 255
+    assert not [p for p in path.parent.iterdir() if p.name.startswith(".")]  # no temporaries left
+
+
+def test_round_trip_depth_within_1mm(written, loaded):
+    path, _ = written
+    scene = make_scene(7)
+    assert len(loaded) == N_FRAMES and loaded.dropped == {"no_depth": 0, "no_pose": 0}
+    f = loaded.frames[3]
+    _, dep_f = read_tum_list(path / "depth.txt")
+    raw = cv2.imread(str(path / dep_f[3]), cv2.IMREAD_UNCHANGED).astype(np.float64) / 5000
+    # The written poses, re-read and interpolated, are the rendered ones; so is the written depth.
+    pose = camera_pose(scene, 3 / (N_FRAMES - 1))
+    np.testing.assert_allclose(f.world_from_camera, pose, atol=1e-7)
+    _, depth, _ = render(scene, pose, 640, 480)
+    assert np.abs(raw - depth).max() < 1e-3
+    # The loaded 256x192 depth is the full-resolution depth at the source pixel nearest each centre.
+    v, u = np.meshgrid(np.arange(192), np.arange(256), indexing="ij")
+    src = depth[np.round(2.5 * v + 0.75).astype(int), np.round(2.5 * u + 0.75).astype(int)]
+    assert np.all(f.depth > 0)
+    assert np.abs(f.depth - src).max() < 1e-3
+
+
+def test_depths_and_motion_are_realistic(loaded):
+    d = np.concatenate([f.depth.ravel() for f in loaded.frames])
+    lo, hi = np.percentile(d, [5, 95])
+    assert 0.4 < lo and hi < 6.5 and np.median(d) > 1.0
+    poses = np.stack([f.world_from_camera for f in loaded.frames])
+    travel = np.linalg.norm(poses[-1, :3, 3] - poses[0, :3, 3])
+    assert 0.5 <= travel <= 1.0
+    r = poses[0, :3, :3].T @ poses[-1, :3, :3]
+    angle = np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1)))
+    assert 3 < angle < 45
+
+
+def test_warp_with_written_poses_beats_identity(loaded):
+    for k in (3, N_FRAMES - 1):
+        warped, unoccluded, agree, identity = warp_errors(loaded.frames[0], loaded.frames[k])
+        assert agree > 0.6, (k, agree)  # rendered depths agree across views where not occluded
+        assert unoccluded < 0.2 * identity, (k, unoccluded, identity)
+        assert warped < 0.5 * identity, (k, warped, identity)
+
+
+def test_normals_and_boundaries_loaded(loaded):
+    f = loaded.frames[0]
+    assert f.normals.shape == (192, 256, 3) and f.boundaries.shape == (192, 256)
+    norm = np.linalg.norm(f.normals, axis=-1)
+    np.testing.assert_allclose(norm[f.depth > 0], 1.0, atol=1e-3)
+    est, valid = normals_from_depth(f.depth, f.intrinsics)
+    ok = valid & (f.boundaries == 0)
+    cos = np.sum(est * f.normals, axis=-1)[ok]
+    assert np.median(cos) > 0.99  # finite differences of the loaded depth agree with the analytic normals
+    assert 0.005 < f.boundaries.mean() < 0.2
+    # Normals face the camera: n . ray < 0.
+    assert np.median(f.normals[..., 2][f.depth > 0]) < 0
+
+
+def test_deterministic_and_seed_dependent():
+    pose = camera_pose(make_scene(3), 0.5)
+    a = render(make_scene(3), pose, 160, 120)
+    b = render(make_scene(3), pose, 160, 120)
+    c = render(make_scene(4), pose, 160, 120)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert np.abs(a[0] - c[0]).mean() > 0.02
+    assert DEFAULT_EVAL_SEED == 2020
+
+
+def test_textured_and_textureless_surfaces(loaded):
+    grey = loaded.frames[0].image.mean(axis=-1)
+    mean = cv2.blur(grey, (7, 7))
+    std = np.sqrt(np.maximum(cv2.blur(grey * grey, (7, 7)) - mean * mean, 0))  # 7x7 local contrast
+    assert np.mean(std > 0.03) > 0.5  # most of the image is textured
+    assert np.mean(std < 0.005) > 0.02  # some is deliberately flat
+
+
+def test_reuse_replace_and_refuse(tmp_path):
+    out = tmp_path / "s"
+    write_synthetic_sequence(out, seed=1, num_frames=2, width=64, height=48)
+    stamp = (out / "scene.json").stat().st_mtime_ns
+    write_synthetic_sequence(out, seed=1, num_frames=2, width=64, height=48)
+    assert (out / "scene.json").stat().st_mtime_ns == stamp  # reused, not re-rendered
+    write_synthetic_sequence(out, seed=1, num_frames=3, width=64, height=48)
+    assert json.loads((out / "scene.json").read_text())["num_frames"] == 3
+    assert len(list((out / "rgb").iterdir())) == 3
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s"]
+    small = load_tum(out)
+    assert len(small) == 3 and small.frames[0].depth.shape == (192, 256)
+    other = tmp_path / "user"
+    other.mkdir()
+    (other / "keep.txt").write_text("mine")
+    with pytest.raises(DataError, match="user"):
+        write_synthetic_sequence(other, seed=1, num_frames=2)
+    assert (other / "keep.txt").read_text() == "mine"
+    with pytest.raises(DataError, match="num_frames"):
+        write_synthetic_sequence(tmp_path / "z", num_frames=0)
