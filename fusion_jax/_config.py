@@ -36,9 +36,11 @@ class FusionConfig:
     gd_step_size: float = 0.2
     gd_step_size_tv: float = 0.05
     # optimistix solver tolerances and step budget.
-    solver_rtol: float = 1e-6
-    solver_atol: float = 1e-6
-    solver_max_steps: int = 200
+    solver_rtol: float = 1e-4
+    solver_atol: float = 1e-4
+    solver_max_steps: int = 100
+    # Steps of the final solve in depth itself (well posed for implicit gradients); see _extraction.py.
+    solver_polish_steps: int = 10
     # Keyframe warping: occupancy of space no old voxel covers.
     unknown_occupancy: float = 0.01
     # Keyframe policy: a pixel is an inlier when its current depth projects inside the frame with

@@ -150,29 +150,50 @@ def extract_depth(
         def step(_, d):
             return d - eta * grad(d) / diag
 
-        depth = jax.lax.fori_loop(0, config.gd_steps, step, d0)
+        depth = jnp.clip(jax.lax.fori_loop(0, config.gd_steps, step, d0), config.min_depth, config.max_depth)
         return Extraction(depth, cost(depth), jnp.asarray(config.gd_steps, jnp.int32))
 
     scale = jax.lax.rsqrt(diag)
     shapes = pyramid_shapes(h, w)
+    weights = level_weights(len(shapes), jnp.mean((1.0 / config.kde_sigma**2) / diag))
 
     def cost_z(z, args):
         log_p_, normals_, boundaries_, rays_, d0_, scale_ = args
-        depth_ = d0_ + scale_ * from_pyramid(z, (h, w))
+        depth_ = d0_ + scale_ * from_pyramid(z, (h, w), weights)
         return extraction_cost(depth_, log_p_, normals_, boundaries_, rays_, config, regulariser)
 
+    solver_ = optx.LBFGS(rtol=config.solver_rtol, atol=config.solver_atol)
     sol = optx.minimise(
         cost_z,
-        optx.LBFGS(rtol=config.solver_rtol, atol=config.solver_atol),
+        solver_,
         tuple(jnp.zeros(shape, d0.dtype) for shape in shapes),
-        args=(log_p, normals, boundaries, rays, d0, scale),
+        args=jax.lax.stop_gradient((log_p, normals, boundaries, rays, d0, scale)),
         max_steps=config.solver_max_steps,
+        throw=False,
+    )
+    z_depth = jax.lax.stop_gradient(d0 + scale * from_pyramid(sol.value, (h, w), weights))
+
+    # The hierarchical basis is over-complete, so its Hessian is singular: gradients come from a short
+    # polishing solve in depth itself, started at the optimum, whose implicit adjoint (conjugate gradients
+    # on the Jacobi-scaled Hessian, positive definite at a strict minimum) is well posed.
+    def cost_u(u, args):
+        log_p_, normals_, boundaries_, rays_, scale_ = args
+        return extraction_cost(z_depth + scale_ * u, log_p_, normals_, boundaries_, rays_, config, regulariser)
+
+    polish = optx.minimise(
+        cost_u,
+        solver_,
+        jnp.zeros_like(d0),
+        args=(log_p, normals, boundaries, rays, scale),
+        max_steps=config.solver_polish_steps,
         throw=False,
         adjoint=optx.ImplicitAdjoint(linear_solver=lx.CG(rtol=1e-6, atol=1e-6, max_steps=1000)),
         tags=frozenset({lx.symmetric_tag, lx.positive_semidefinite_tag}),
     )
-    depth = d0 + scale * from_pyramid(sol.value, (h, w))
-    return Extraction(depth, cost(depth), sol.stats["num_steps"].astype(jnp.int32))
+    # Depths outside the bin range have no support in the volume (only Gaussian tails): clip them.
+    depth = jnp.clip(z_depth + scale * polish.value, config.min_depth, config.max_depth)
+    steps = sol.stats["num_steps"] + polish.stats["num_steps"]
+    return Extraction(depth, cost(depth), steps.astype(jnp.int32))
 
 
 def pyramid_shapes(height: int, width: int, coarsest: int = 3) -> list[tuple[int, int]]:
@@ -183,13 +204,23 @@ def pyramid_shapes(height: int, width: int, coarsest: int = 3) -> list[tuple[int
     return shapes
 
 
-def from_pyramid(levels, shape: tuple[int, int]) -> Float[Array, "H W"]:
-    """sum_l upsample_l(z_l): a hierarchical-basis change of variables (Szeliski 1990).
+def level_weights(num_levels: int, unary_fraction: Float[Array, ""]) -> list[Float[Array, ""]]:
+    """c_l = (1 + (4^l - 1) u)^-1/2: keeps every level's curvature near 1.
+
+    A level-l variable moves ~4^l pixels: the pairwise (Laplacian-like) curvature of such a smooth bump
+    does not grow with l in 2D, but the unary one grows like 4^l; u is the unary share of D.
+    """
+    u = jax.lax.stop_gradient(unary_fraction)
+    return [jax.lax.rsqrt(1.0 + (4.0**level - 1.0) * u) for level in range(num_levels)]
+
+
+def from_pyramid(levels, shape: tuple[int, int], weights) -> Float[Array, "H W"]:
+    """sum_l c_l upsample_l(z_l): a hierarchical-basis change of variables (Szeliski 1990).
 
     The normal term behaves like a 2D Laplacian, whose condition number grows with the image size; in
-    the hierarchical basis it grows only like log^2, so L-BFGS needs a few tens of steps, not thousands.
+    the hierarchical basis it grows only like log^2, so L-BFGS needs far fewer steps.
     """
-    total = levels[0]
-    for z in levels[1:]:
-        total = total + jax.image.resize(z, shape, "linear")
+    total = weights[0] * levels[0]
+    for c, z in zip(weights[1:], levels[1:], strict=True):
+        total = total + c * jax.image.resize(z, shape, "linear")
     return total

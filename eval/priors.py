@@ -1,0 +1,62 @@
+"""Where each keyframe's prior comes from: the trained network, a constant histogram, or nothing (uniform)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax.numpy as jnp
+
+import fusion_jax as fj
+from fusion_jax.data import DataError
+
+
+class PriorSource:
+    """``source(image) -> Prior``; ``name`` says which in the tables and metrics.json."""
+
+    name: str = "uniform"
+
+    def __init__(self, config: fj.FusionConfig):
+        self.config = config
+
+    def __call__(self, image) -> fj.Prior:
+        return fj.uniform_prior(self.config)
+
+    def constant(self, prior: fj.Prior) -> fj.Prior | None:
+        """The constant-distribution baseline with ``prior``'s normals and boundaries (None: no histogram)."""
+        return None
+
+
+class NetworkPriorSource(PriorSource):
+    """A trained PriorNetwork checkpoint (None: the shipped default)."""
+
+    def __init__(self, config: fj.FusionConfig, checkpoint: str | Path | None = None):
+        super().__init__(config)
+        from fusion_jax.network import CheckpointError, PriorNetwork
+
+        try:
+            self.network = PriorNetwork.from_checkpoint(checkpoint)
+            self.network.check_config(config)
+        except CheckpointError as e:
+            raise DataError(str(e)) from None
+        meta = self.network.metadata
+        self.name = f"network:{meta.get('backbone', '?')}:{Path(meta.get('file', checkpoint or 'default')).name}"
+        self.histogram = jnp.asarray(self.network.mean_distribution)
+
+    def __call__(self, image) -> fj.Prior:
+        return self.network.predict(image)
+
+    def constant(self, prior: fj.Prior) -> fj.Prior:
+        k = self.config.num_bins
+        p = jnp.broadcast_to(self.histogram / jnp.sum(self.histogram), prior.probabilities.shape[:2] + (k,))
+        return fj.Prior(p, prior.normals, prior.boundaries)
+
+
+def make_prior_source(kind: str, config: fj.FusionConfig, checkpoint: str | None = None) -> PriorSource:
+    """``kind`` is "network" (a checkpoint; default the shipped one) or "uniform" (photometric only)."""
+    if kind == "network":
+        return NetworkPriorSource(config, checkpoint)
+    if kind == "uniform":
+        return PriorSource(config)
+    raise DataError(f"unknown prior {kind!r}; known: network, uniform")
+
+

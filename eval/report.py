@@ -1,0 +1,190 @@
+"""The report of an evaluation: Markdown tables, metrics.json and figures (written atomically)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+import fusion_jax as fj  # noqa: E402
+
+from .run import EvaluationResult  # noqa: E402
+
+ROW_NAMES = {
+    "fusion": {
+        "network": "Network-Only",
+        "constant": "Constant prior (training histogram)",
+        "photometric": "Photometric-Only",
+        "fused": "Fused",
+    },
+    "regularisation": {
+        "none": "No Optimisation",
+        "smoothing": "Smoothing-Only",
+        "tv": "Total Variation",
+        "normals": "Normals + Occlusions",
+    },
+    "warping": {"off": "No Keyframe Warping", "on": "Keyframe Warping"},
+}
+TITLES = {
+    "fusion": "Table 1: fusion",
+    "regularisation": "Table 2: regularisation",
+    "warping": "Table 3: keyframe warping",
+}
+# The paper's Table 1-3 rows (L1-rel, L2-rel, RMSE) for the sequences that have them, for comparison.
+PAPER = {
+    "fr1/rpy": {
+        ("fusion", "network"): (0.242, 0.199, 0.577),
+        ("fusion", "photometric"): (0.514, 0.577, 1.047),
+        ("fusion", "fused"): (0.255, 0.212, 0.614),
+        ("regularisation", "none"): (0.327, 0.434, 0.781),
+        ("regularisation", "smoothing"): (0.320, 0.390, 0.755),
+        ("regularisation", "tv"): (0.265, 0.231, 0.621),
+        ("regularisation", "normals"): (0.255, 0.212, 0.614),
+        ("warping", "off"): (0.297, 0.263, 0.654),
+        ("warping", "on"): (0.255, 0.212, 0.614),
+    },
+    "fr1/xyz": {
+        ("fusion", "network"): (0.241, 0.162, 0.432),
+        ("fusion", "photometric"): (0.517, 0.403, 0.764),
+        ("fusion", "fused"): (0.225, 0.137, 0.401),
+        ("regularisation", "none"): (0.299, 0.303, 0.595),
+        ("regularisation", "smoothing"): (0.296, 0.298, 0.590),
+        ("regularisation", "tv"): (0.255, 0.212, 0.493),
+        ("regularisation", "normals"): (0.225, 0.137, 0.401),
+        ("warping", "off"): (0.315, 0.247, 0.521),
+        ("warping", "on"): (0.225, 0.137, 0.401),
+    },
+}
+
+
+def markdown_tables(result: EvaluationResult, sequence: str) -> str:
+    """The paper's three tables for ``sequence``, with the paper's rows beside ours where it has them."""
+    paper = PAPER.get(sequence, {})
+    lines = [
+        f"# {sequence}: {len(result.keyframes)} keyframes, {result.frames} frames, "
+        f"wall time {result.wall_time_s:.1f} s",
+        "",
+        f"Prior: `{result.prior}`. Metrics are averaged over keyframes (pixel-pooled figures in metrics.json).",
+        "",
+    ]
+    for table in ("fusion", "regularisation", "warping"):
+        rows = result.table(table)
+        lines += [f"## {TITLES[table]}", ""]
+        head = "| System | L1-rel | L2-rel | RMSE | delta<1.25 | RMSE-log |"
+        if paper:
+            head += " paper L1-rel | paper L2-rel | paper RMSE |"
+        lines += [head, "|" + "---|" * (head.count("|") - 1)]
+        for row, m in rows.items():
+            line = f"| {ROW_NAMES[table][row]} | {m['l1_rel']:.3f} | {m['l2_rel']:.3f} | {m['rmse']:.3f} "
+            line += f"| {m['delta1']:.3f} | {m['rmse_log']:.3f} |"
+            if paper:
+                ref = paper.get((table, row))
+                line += " | ".join(f" {v:.3f}" for v in ref) + " |" if ref else " - | - | - |"
+            lines.append(line)
+        lines.append("")
+    return "\n".join(lines)
+
+
+def metrics_json(result: EvaluationResult, sequence: str) -> dict:
+    out = {t: result.table(t) for t in ("fusion", "regularisation", "warping")}
+    out.update(
+        keyframes=len(result.keyframes),
+        frames=result.frames,
+        prior=result.prior,
+        sequence=sequence,
+        wall_time_s=result.wall_time_s,
+        averaging="mean over keyframes of per-keyframe metrics; 'pooled' holds all valid pixels together",
+        pooled={t: result.pooled(t) for t in ("fusion", "regularisation", "warping")},
+        per_keyframe=[
+            {"name": k.name, "index": k.index, "frames_fused": k.frames_fused,
+             "fused_l1_rel": k.metrics[("fusion", "fused")]["l1_rel"]}
+            for k in result.keyframes
+        ],
+    )
+    return json.loads(json.dumps(out, default=float).replace("NaN", "null"))
+
+
+def _depth_figure(result: EvaluationResult, keyframe_index: int, path: Path):
+    k = result.keyframes[keyframe_index]
+    cols = [
+        ("Network", ("argmax", "network"), ("fusion", "network")),
+        ("Photometric", ("argmax", "photometric"), ("fusion", "photometric")),
+        ("Fused", ("argmax", "fused"), ("fusion", "fused")),
+        ("Fused, TV", None, ("regularisation", "tv")),
+        ("Fused, no warping", None, ("warping", "off")),
+    ]
+    valid = k.gt > 0.1
+    lo, hi = (np.percentile(k.gt[valid], [2, 98]) if valid.any() else (0.5, 5.0))
+    fig, axes = plt.subplots(2, len(cols) + 1, figsize=(3.1 * (len(cols) + 1), 5.2))
+    axes[0, 0].imshow(np.clip(k.image, 0, 1))
+    axes[0, 0].set_title(f"keyframe {k.name}")
+    im = axes[1, 0].imshow(np.where(valid, k.gt, np.nan), vmin=lo, vmax=hi, cmap="viridis")
+    axes[1, 0].set_title("ground truth")
+    for j, (title, top, bottom) in enumerate(cols, start=1):
+        if top is not None:
+            axes[0, j].imshow(k.depths[top], vmin=lo, vmax=hi, cmap="viridis")
+            axes[0, j].set_title(f"{title}: argmax")
+        l1 = k.metrics[bottom]["l1_rel"]
+        axes[1, j].imshow(k.depths[bottom], vmin=lo, vmax=hi, cmap="viridis")
+        axes[1, j].set_title(f"{title}: optimised\nL1-rel {l1:.3f}")
+    for ax in axes.ravel():
+        ax.axis("off")
+    fig.colorbar(im, ax=axes, shrink=0.6, label="depth (m)")
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def _pdf_figure(result: EvaluationResult, config: fj.FusionConfig, path: Path):
+    k = max(result.keyframes, key=lambda r: r.frames_fused)
+    pixels = k.pixels
+    d = np.geomspace(config.min_depth, config.max_depth, 600).astype(np.float32)
+    rows = [("network", "tab:red", "Network"), ("photometric", "tab:green", "Photometric"), ("fused", "tab:blue", "Fused")]
+    fig, axes = plt.subplots(3, len(pixels), figsize=(3.2 * len(pixels), 6.6), sharex=True)
+    for j, (y, x) in enumerate(pixels):
+        for i, (name, colour, label) in enumerate(rows):
+            p = k.volumes[name][j]
+            f = np.asarray(fj.kde_pdf(np.broadcast_to(p, (len(d), len(p))), d, config))
+            ax = axes[i, j]
+            ax.plot(d, f, color=colour)
+            ax.axvline(float(k.gt[y, x]), color="k", ls="--", lw=1)
+            ax.set_xscale("log")
+            if j == 0:
+                ax.set_ylabel(f"{label}\ndensity")
+            if i == 0:
+                ax.set_title(f"pixel {'ABCD'[j]} ({x}, {y}), gt {k.gt[y, x]:.2f} m")
+        axes[-1, j].set_xlabel("depth (m)")
+    fig.suptitle(f"KDE depth densities at keyframe {k.name} after {k.frames_fused} reference frames")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def write_report(result: EvaluationResult, sequence: str, config: fj.FusionConfig, out_dir: Path) -> Path:
+    """Write tables.md, metrics.json and the figures into ``out_dir`` atomically (temp folder + rename)."""
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
+    try:
+        (tmp / "tables.md").write_text(markdown_tables(result, sequence) + "\n")
+        (tmp / "metrics.json").write_text(json.dumps(metrics_json(result, sequence), indent=1) + "\n")
+        if result.keyframes:
+            picks = sorted({0, len(result.keyframes) // 2, len(result.keyframes) - 1})
+            for j in picks:
+                _depth_figure(result, j, tmp / f"depth_keyframe{j:02d}.png")
+            _pdf_figure(result, config, tmp / "pdfs.png")
+        if out_dir.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old-", dir=out_dir.parent))
+            os.rename(out_dir, old / "x")
+            shutil.rmtree(old, ignore_errors=True)
+        os.rename(tmp, out_dir)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out_dir

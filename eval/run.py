@@ -1,0 +1,184 @@
+"""Run the mapper with ground-truth poses over a sequence and score every ablation of the paper's tables.
+
+All variants share one keyframe schedule (driven by the full system: fused, with warping), so each
+table compares the same keyframes:
+
+    volume          prior                   photometric frames   warping
+    network         network                 no                   -
+    constant        training histogram      no                   -
+    photometric     uniform                 yes                  yes
+    fused           network                 yes                  yes
+    fused_nowarp    network                 yes                  no
+
+Every keyframe's depth maps are extracted after its last reference frame (see VARIANTS for the
+extraction of each table row) and compared with the keyframe's ground-truth depth.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+import fusion_jax as fj
+from fusion_jax.data import Frame
+
+from .metrics import average_metrics, depth_metrics, error_sums, pooled_metrics
+from .priors import PriorSource
+
+# (table, row) -> (volume, regulariser, init, solver). The paper initialises the photometric-only
+# optimisation at the expected depth (its argmax is too noisy on textureless surfaces).
+VARIANTS: dict[tuple[str, str], tuple[str, str, str, str]] = {
+    ("fusion", "network"): ("network", "normals", "argmax", "lbfgs"),
+    ("fusion", "constant"): ("constant", "normals", "argmax", "lbfgs"),
+    ("fusion", "photometric"): ("photometric", "normals", "expected", "lbfgs"),
+    ("fusion", "fused"): ("fused", "normals", "argmax", "lbfgs"),
+    ("regularisation", "none"): ("fused", "none", "argmax", "none"),
+    ("regularisation", "smoothing"): ("fused", "none", "argmax", "lbfgs"),
+    ("regularisation", "tv"): ("fused", "tv", "argmax", "lbfgs"),
+    ("regularisation", "normals"): ("fused", "normals", "argmax", "lbfgs"),
+    ("warping", "off"): ("fused_nowarp", "normals", "argmax", "lbfgs"),
+    ("warping", "on"): ("fused", "normals", "argmax", "lbfgs"),
+}
+PHOTOMETRIC_VOLUMES = ("photometric", "fused", "fused_nowarp")
+
+
+@dataclasses.dataclass
+class KeyframeResult:
+    """What one keyframe leaves for the report: its metrics, depth maps and a few volumes."""
+
+    index: int
+    name: str
+    frames_fused: int
+    metrics: dict[tuple[str, str], dict[str, float]]
+    sums: dict[tuple[str, str], dict[str, float]]
+    image: np.ndarray
+    gt: np.ndarray
+    depths: dict[tuple[str, str], np.ndarray]
+    pixels: np.ndarray  # (4, 2) probe pixels (y, x)
+    volumes: dict[str, np.ndarray]  # each volume's distributions at the probe pixels
+
+
+@dataclasses.dataclass
+class EvaluationResult:
+    keyframes: list[KeyframeResult]
+    frames: int
+    wall_time_s: float
+    prior: str
+
+    def rows(self, table: str) -> list[str]:
+        """The rows of ``table`` that every keyframe has (no "constant" row without a histogram)."""
+        return [r for (t, r) in VARIANTS if t == table and all((t, r) in k.metrics for k in self.keyframes)]
+
+    def table(self, name: str) -> dict[str, dict[str, float]]:
+        """Each row's metrics, averaged over keyframes."""
+        return {row: average_metrics([k.metrics[(name, row)] for k in self.keyframes]) for row in self.rows(name)}
+
+    def pooled(self, name: str) -> dict[str, dict[str, float]]:
+        """Each row's metrics over all valid pixels of all keyframes together."""
+        return {row: pooled_metrics([k.sums[(name, row)] for k in self.keyframes]) for row in self.rows(name)}
+
+
+class _Keyframe:
+    """The five volumes of the current keyframe."""
+
+    def __init__(self, index, frame: Frame, prior_source: PriorSource, config, previous: _Keyframe | None):
+        self.index, self.frame, self.config = index, frame, config
+        k = frame.intrinsics
+        prior = prior_source(frame.image)
+        photometric_prior = fj.Prior(jnp.full_like(prior.probabilities, 1.0 / config.num_bins), prior.normals, prior.boundaries)
+        constant = prior_source.constant(prior)
+        image, pose = frame.image, frame.world_from_camera
+        self.states = {
+            "network": fj.init_keyframe(image, pose, prior, config),
+            "photometric": fj.init_keyframe(
+                image, pose, photometric_prior, config,
+                previous=previous and previous.states["photometric"], intrinsics=k,
+            ),
+            "fused": fj.init_keyframe(
+                image, pose, prior, config, previous=previous and previous.states["fused"], intrinsics=k
+            ),
+            "fused_nowarp": fj.init_keyframe(image, pose, prior, config),
+        }
+        if constant is not None:
+            self.states["constant"] = fj.init_keyframe(image, pose, constant, config)
+
+    @property
+    def frames_fused(self) -> int:
+        return int(self.states["fused"].frames_fused)
+
+    def add(self, frame: Frame):
+        for name in PHOTOMETRIC_VOLUMES:
+            self.states[name] = fj.add_frame(
+                self.states[name], frame.image, frame.world_from_camera, frame.intrinsics, self.config
+            )
+
+    def finish(self, pixels: np.ndarray) -> KeyframeResult:
+        gt = self.frame.depth
+        metrics, sums, depths, cache = {}, {}, {}, {}
+        for key, (volume, regulariser, init, solver) in VARIANTS.items():
+            if volume not in self.states:
+                continue
+            spec = (volume, regulariser, init, solver)
+            if spec not in cache:
+                e = fj.extract(self.states[volume], self.frame.intrinsics, self.config, regulariser, init, solver)
+                cache[spec] = np.asarray(e.depth)
+            depths[key] = cache[spec]
+            metrics[key] = depth_metrics(cache[spec], gt)
+            sums[key] = error_sums(cache[spec], gt)
+        for name in ("network", "photometric", "fused"):
+            depths[("argmax", name)] = np.asarray(fj.argmax_depth(self.states[name].probabilities, self.config))
+        volumes = {n: np.asarray(s.probabilities)[pixels[:, 0], pixels[:, 1]] for n, s in self.states.items()}
+        return KeyframeResult(
+            self.index, self.frame.name, self.frames_fused, metrics, sums, self.frame.image, gt, depths, pixels, volumes
+        )
+
+
+def probe_pixels(gt: np.ndarray, count: int = 4) -> np.ndarray:
+    """``count`` pixels with valid ground truth, spread over the image (for the PDF figure)."""
+    h, w = gt.shape
+    out = []
+    for fy, fx in [(0.3, 0.25), (0.3, 0.75), (0.7, 0.25), (0.7, 0.75), (0.5, 0.5)][:count]:
+        y, x = int(fy * h), int(fx * w)
+        ys, xs = np.nonzero(gt > 0.1)
+        if len(ys):
+            j = np.argmin((ys - y) ** 2 + (xs - x) ** 2)
+            y, x = ys[j], xs[j]
+        out.append((y, x))
+    return np.asarray(out)
+
+
+def evaluate_sequence(
+    frames: list[Frame], prior_source: PriorSource, config: fj.FusionConfig, *, progress: bool = True
+) -> EvaluationResult:
+    """Map the sequence keyframe by keyframe (keyframe policy: ``fj.inlier_fraction``) and score all variants.
+
+    The first frame after a new keyframe is always fused; from then on a frame whose inlier fraction
+    against the fused volume drops below ``config.keyframe_inlier_fraction`` starts a new keyframe.
+    A keyframe that fused no reference frame (the last frame of a sequence) is not scored.
+    """
+    start = time.perf_counter()
+    results: list[KeyframeResult] = []
+    current: _Keyframe | None = None
+    pixels = None
+    for i, frame in enumerate(tqdm(frames, desc="frames", unit="frame", disable=not progress)):
+        if current is not None and current.frames_fused >= 1:
+            fraction = fj.inlier_fraction(
+                current.states["fused"], frame.image, frame.world_from_camera, frame.intrinsics, config
+            )
+            if fj.needs_new_keyframe(fraction, config):
+                results.append(current.finish(pixels))
+                current = _Keyframe(i, frame, prior_source, config, previous=current)
+                pixels = probe_pixels(frame.depth)
+                continue
+        if current is None:
+            current = _Keyframe(i, frame, prior_source, config, previous=None)
+            pixels = probe_pixels(frame.depth)
+            continue
+        current.add(frame)
+    if current is not None and current.frames_fused >= 1:
+        results.append(current.finish(pixels))
+    return EvaluationResult(results, len(frames), time.perf_counter() - start, prior_source.name)

@@ -1,0 +1,71 @@
+"""Training losses: the ordinal depth loss (paper eq. 1), cosine normal loss, class-balanced BCE."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+
+def _masked_mean(per_pixel: Float[Array, "*s"], valid: Bool[Array, "*s"]) -> Float[Array, ""]:
+    w = valid.astype(per_pixel.dtype)
+    return jnp.sum(jnp.where(valid, per_pixel, 0.0)) / jnp.maximum(jnp.sum(w), 1.0)
+
+
+def ordinal_loss_per_pixel(logits: Float[Array, "*s K"], target: Int[Array, "*s"]) -> Float[Array, "*s"]:
+    """Eq. 1 per pixel: -[sum_{k<=k*} log P(k*>=k) + sum_{k>k*} log(1 - P(k*>=k))].
+
+    P(k* >= k) is the reverse cumulative sum of softmax(logits). Computed in log space with the
+    logsumexp shift: with e_j = exp(l_j - max l), log P(k*>=k) = log sum_{j>=k} e_j - log sum_j e_j, and
+    log(1 - P(k*>=k)) = log P(k* < k) = log sum_{j<k} e_j - log sum_j e_j, a direct sum (never a
+    difference, so no cancellation near P = 1). The partial sums are one K x K triangular matmul
+    (much faster on CPU than a cumulative scan). Sums are floored at the smallest normal float, so a
+    tail more than ~87 nats below the mode costs a bounded, finite amount instead of inf/NaN.
+    """
+    k = logits.shape[-1]
+    logits = logits.astype(jnp.float32)
+    m = jax.lax.stop_gradient(jnp.max(logits, axis=-1, keepdims=True))
+    e = jnp.exp(logits - m)
+    idx = jnp.arange(k)
+    upper = (idx[:, None] >= idx[None, :]).astype(e.dtype)  # upper[j, k] = 1 if j >= k
+    lower = (idx[:, None] < idx[None, :]).astype(e.dtype)  # lower[j, k] = 1 if j < k
+    tiny = jnp.finfo(jnp.float32).tiny
+    log_z = jnp.log(jnp.sum(e, axis=-1, keepdims=True))
+    log_ge = jnp.log(jnp.maximum(e @ upper, tiny)) - log_z
+    log_lt = jnp.log(jnp.maximum(e @ lower, tiny)) - log_z
+    below = idx <= target[..., None]
+    return -jnp.sum(jnp.where(below, log_ge, log_lt), axis=-1)
+
+
+def ordinal_loss(
+    logits: Float[Array, "*s K"], target: Int[Array, "*s"], valid: Bool[Array, "*s"]
+) -> Float[Array, ""]:
+    """Ordinal loss (eq. 1) averaged over valid pixels."""
+    return _masked_mean(ordinal_loss_per_pixel(logits, target), valid)
+
+
+def normal_loss(
+    pred: Float[Array, "*s 3"], target: Float[Array, "*s 3"], valid: Bool[Array, "*s"]
+) -> Float[Array, ""]:
+    """Mean of 1 - cos(angle) between predicted and ground-truth normals over valid pixels."""
+    pn = pred / jnp.sqrt(jnp.sum(pred**2, -1, keepdims=True) + 1e-12)
+    tn = target / jnp.sqrt(jnp.sum(target**2, -1, keepdims=True) + 1e-12)
+    return _masked_mean(1.0 - jnp.sum(pn * tn, -1), valid)
+
+
+def balanced_bce_loss(
+    logits: Float[Array, "*s"], target: Float[Array, "*s"], valid: Bool[Array, "*s"]
+) -> Float[Array, ""]:
+    """Class-balanced binary cross-entropy (HED-style) for (soft) boundary targets in [0, 1].
+
+    Positives are weighted by the fraction of negatives and vice versa (over the valid pixels of the
+    batch), so the rare boundary class is not ignored; the result is scaled so that a 50/50 batch
+    gives the plain BCE.
+    """
+    w = valid.astype(logits.dtype)
+    pos = jnp.sum(target * w) / jnp.maximum(jnp.sum(w), 1.0)
+    pos = jnp.clip(pos, 1e-3, 1.0 - 1e-3)
+    log_p = jax.nn.log_sigmoid(logits)
+    log_q = jax.nn.log_sigmoid(-logits)
+    per = -2.0 * ((1.0 - pos) * target * log_p + pos * (1.0 - target) * log_q)
+    return _masked_mean(per, valid)

@@ -1,0 +1,84 @@
+"""PriorNetwork: a trained DepthPriorNet plus its metadata, predicting a ``fusion_jax.Prior`` per image."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .._config import FusionConfig
+from .._prior import Prior, constant_prior
+from ._checkpoint import Checkpoint, CheckpointError, load_checkpoint
+from ._model import DepthPriorNet
+
+ASSETS = Path(__file__).resolve().parent.parent / "assets"
+DEFAULT_CHECKPOINT = ASSETS / "prior_efficientnet_lite0.msgpack"
+
+
+class PriorNetwork:
+    """A DepthPriorNet with trained variables; ``predict(image)`` gives the keyframe Prior."""
+
+    def __init__(self, checkpoint: Checkpoint):
+        meta = checkpoint.metadata
+        self.metadata = meta
+        self.model = DepthPriorNet(
+            backbone=meta["backbone"],
+            num_bins=int(meta["num_bins"]),
+            bottleneck_features=int(meta["bottleneck_features"]),
+            decoder_features=tuple(int(f) for f in meta["decoder_features"]),
+        )
+        self.variables = jax.tree.map(jnp.asarray, checkpoint.variables)
+        self._apply = jax.jit(lambda v, x: self.model.apply(v, x, train=False))
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike | None = None) -> PriorNetwork:
+        """Load a checkpoint file; None = the shipped default in fusion_jax/assets/."""
+        return cls(load_checkpoint(DEFAULT_CHECKPOINT if path is None else path))
+
+    @property
+    def config(self) -> FusionConfig:
+        """The FusionConfig (bins, depth range, resolution) the network was trained for."""
+        m = self.metadata
+        return FusionConfig(
+            num_bins=int(m["num_bins"]),
+            min_depth=float(m["min_depth"]),
+            max_depth=float(m["max_depth"]),
+            width=int(m["width"]),
+            height=int(m["height"]),
+        )
+
+    def check_config(self, config: FusionConfig) -> None:
+        """Raise CheckpointError if ``config``'s bins or depth range differ from the network's."""
+        mine = self.config
+        for k in ("num_bins", "min_depth", "max_depth"):
+            if not np.isclose(getattr(config, k), getattr(mine, k)):
+                raise CheckpointError(f"network was trained with {k}={getattr(mine, k)}, config has {getattr(config, k)}")
+
+    @property
+    def mean_distribution(self) -> Float[np.ndarray, " K"]:
+        """The training set's mean depth-bin histogram (for ``constant_prior``)."""
+        return np.asarray(self.metadata["mean_bin_histogram"], np.float32)
+
+    def constant_prior(self, config: FusionConfig | None = None) -> Prior:
+        """The constant-prior baseline: the training histogram at every pixel."""
+        return constant_prior(jnp.asarray(self.mean_distribution), config or self.config)
+
+    def outputs(self, images: Float[Array, "B H W 3"]) -> dict[str, Array]:
+        """Raw network outputs for a batch of RGB [0, 1] images."""
+        return self._apply(self.variables, jnp.asarray(images, jnp.float32))
+
+    def predict(self, image: Float[Array, "H W 3"]) -> Prior:
+        """Prior for one RGB image in [0, 1]: softmax probabilities, unit normals, sigmoid boundaries."""
+        image = jnp.asarray(image, jnp.float32)
+        if image.ndim != 3 or image.shape[-1] != 3:
+            raise ValueError(f"image must be (H, W, 3) RGB, got shape {image.shape}")
+        out = self.outputs(image[None])
+        return Prior(
+            jax.nn.softmax(out["logits"][0], axis=-1),
+            out["normals"][0],
+            jax.nn.sigmoid(out["boundary_logits"][0]),
+        )
