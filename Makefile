@@ -22,7 +22,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest tests $(ARGS)
 
 bench: $(STAMP)
-	$(BIN)/python -m fusion_jax.bench $(ARGS)
+	$(BIN)/python -m eval.bench $(ARGS)
 
 eval: $(STAMP)
 	$(BIN)/python -m eval $(if $(SEQ),--seq $(SEQ)) --tum-root '$(TUM_ROOT)' $(if $(FRAMES),--frames $(FRAMES)) $(ARGS)

@@ -38,8 +38,13 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run the mapper with ground-truth poses and print the paper's fusion, regularisation "
         "and warping tables. With no --seq: the embedded synthetic default scene.",
     )
-    p.add_argument("--seq", default=None, help=f"TUM sequence, e.g. fr1/xyz (known: {', '.join(TUM_SEQUENCES)})")
-    p.add_argument("--tum-root", default=os.environ.get("TUM_ROOT", "data/tum"), help="folder holding TUM sequences")
+    p.add_argument(
+        "--seq", default=None, help=f"TUM sequence, e.g. fr1/xyz (known: {', '.join(TUM_SEQUENCES)})"
+    )
+    p.add_argument("--path", default=None, help="a sequence folder in TUM layout (instead of --seq)")
+    p.add_argument(
+        "--tum-root", default=os.environ.get("TUM_ROOT", "data/tum"), help="folder holding TUM sequences"
+    )
     p.add_argument("--frames", type=positive_int, default=None, help="use only the first N frames")
     p.add_argument("--out", default="results", help="results folder (default: results)")
     p.add_argument("--prior", default="network", choices=("network", "uniform"), help="keyframe prior source")
@@ -62,7 +67,12 @@ def _parse(argv):
 
 def load_sequence(args, config: fj.FusionConfig):
     """(display name, frames): a TUM sequence by name, or the synthetic default (written under data/)."""
-    if args.seq is None:
+    if args.path is not None:
+        folder = Path(args.path)
+        if not folder.is_dir():
+            raise DataError(f"sequence folder {folder} does not exist")
+        name = folder.name
+    elif args.seq is None:
         folder = write_synthetic_sequence(
             Path("data") / f"synthetic_seed{DEFAULT_EVAL_SEED}",
             seed=DEFAULT_EVAL_SEED,
@@ -80,14 +90,17 @@ def load_sequence(args, config: fj.FusionConfig):
 
 def main(argv=None) -> int:
     args = _parse(argv)
+    if args.path is not None and args.seq is not None:
+        print("error: give --seq or --path, not both", file=sys.stderr)
+        return 2
     from .priors import make_prior_source
     from .report import markdown_tables, write_report
     from .run import evaluate_sequence
 
     config = fj.FusionConfig()
     try:
-        prior_source = make_prior_source(args.prior, config, args.checkpoint)
         name, sequence = load_sequence(args, config)
+        prior_source = make_prior_source(args.prior, config, args.checkpoint)
     except (DataError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

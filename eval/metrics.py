@@ -15,7 +15,7 @@ def valid_mask(gt: Float[np.ndarray, "H W"]) -> Bool[np.ndarray, "H W"]:
 
 
 def error_sums(pred: Float[np.ndarray, "H W"], gt: Float[np.ndarray, "H W"]) -> dict[str, float]:
-    """Per-pixel error sums over the valid pixels (so maps can be pooled): n and the sums behind each metric."""
+    """Error sums over the valid pixels (so maps can be pooled): n and the sums behind each metric."""
     m = valid_mask(gt)
     d = np.clip(np.asarray(pred, np.float64)[m], 1e-6, None)
     g = np.asarray(gt, np.float64)[m]

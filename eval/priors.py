@@ -39,7 +39,9 @@ class NetworkPriorSource(PriorSource):
         except CheckpointError as e:
             raise DataError(str(e)) from None
         meta = self.network.metadata
-        self.name = f"network:{meta.get('backbone', '?')}:{Path(meta.get('file', checkpoint or 'default')).name}"
+        self.name = (
+            f"network:{meta.get('backbone', '?')}:{Path(meta.get('file', checkpoint or 'default')).name}"
+        )
         self.histogram = jnp.asarray(self.network.mean_distribution)
 
     def __call__(self, image) -> fj.Prior:
@@ -58,5 +60,3 @@ def make_prior_source(kind: str, config: fj.FusionConfig, checkpoint: str | None
     if kind == "uniform":
         return PriorSource(config)
     raise DataError(f"unknown prior {kind!r}; known: network, uniform")
-
-

@@ -72,7 +72,7 @@ def markdown_tables(result: EvaluationResult, sequence: str) -> str:
         f"# {sequence}: {len(result.keyframes)} keyframes, {result.frames} frames, "
         f"wall time {result.wall_time_s:.1f} s",
         "",
-        f"Prior: `{result.prior}`. Metrics are averaged over keyframes (pixel-pooled figures in metrics.json).",
+        f"Prior: `{result.prior}`. Metrics are averaged over keyframes (pooled figures in metrics.json).",
         "",
     ]
     for table in ("fusion", "regularisation", "warping"):
@@ -104,8 +104,12 @@ def metrics_json(result: EvaluationResult, sequence: str) -> dict:
         averaging="mean over keyframes of per-keyframe metrics; 'pooled' holds all valid pixels together",
         pooled={t: result.pooled(t) for t in ("fusion", "regularisation", "warping")},
         per_keyframe=[
-            {"name": k.name, "index": k.index, "frames_fused": k.frames_fused,
-             "fused_l1_rel": k.metrics[("fusion", "fused")]["l1_rel"]}
+            {
+                "name": k.name,
+                "index": k.index,
+                "frames_fused": k.frames_fused,
+                "fused_l1_rel": k.metrics[("fusion", "fused")]["l1_rel"],
+            }
             for k in result.keyframes
         ],
     )
@@ -122,7 +126,7 @@ def _depth_figure(result: EvaluationResult, keyframe_index: int, path: Path):
         ("Fused, no warping", None, ("warping", "off")),
     ]
     valid = k.gt > 0.1
-    lo, hi = (np.percentile(k.gt[valid], [2, 98]) if valid.any() else (0.5, 5.0))
+    lo, hi = np.percentile(k.gt[valid], [2, 98]) if valid.any() else (0.5, 5.0)
     fig, axes = plt.subplots(2, len(cols) + 1, figsize=(3.1 * (len(cols) + 1), 5.2))
     axes[0, 0].imshow(np.clip(k.image, 0, 1))
     axes[0, 0].set_title(f"keyframe {k.name}")
@@ -146,7 +150,11 @@ def _pdf_figure(result: EvaluationResult, config: fj.FusionConfig, path: Path):
     k = max(result.keyframes, key=lambda r: r.frames_fused)
     pixels = k.pixels
     d = np.geomspace(config.min_depth, config.max_depth, 600).astype(np.float32)
-    rows = [("network", "tab:red", "Network"), ("photometric", "tab:green", "Photometric"), ("fused", "tab:blue", "Fused")]
+    rows = [
+        ("network", "tab:red", "Network"),
+        ("photometric", "tab:green", "Photometric"),
+        ("fused", "tab:blue", "Fused"),
+    ]
     fig, axes = plt.subplots(3, len(pixels), figsize=(3.2 * len(pixels), 6.6), sharex=True)
     for j, (y, x) in enumerate(pixels):
         for i, (name, colour, label) in enumerate(rows):

@@ -75,7 +75,9 @@ class EvaluationResult:
 
     def table(self, name: str) -> dict[str, dict[str, float]]:
         """Each row's metrics, averaged over keyframes."""
-        return {row: average_metrics([k.metrics[(name, row)] for k in self.keyframes]) for row in self.rows(name)}
+        return {
+            row: average_metrics([k.metrics[(name, row)] for k in self.keyframes]) for row in self.rows(name)
+        }
 
     def pooled(self, name: str) -> dict[str, dict[str, float]]:
         """Each row's metrics over all valid pixels of all keyframes together."""
@@ -89,14 +91,20 @@ class _Keyframe:
         self.index, self.frame, self.config = index, frame, config
         k = frame.intrinsics
         prior = prior_source(frame.image)
-        photometric_prior = fj.Prior(jnp.full_like(prior.probabilities, 1.0 / config.num_bins), prior.normals, prior.boundaries)
+        photometric_prior = fj.Prior(
+            jnp.full_like(prior.probabilities, 1.0 / config.num_bins), prior.normals, prior.boundaries
+        )
         constant = prior_source.constant(prior)
         image, pose = frame.image, frame.world_from_camera
         self.states = {
             "network": fj.init_keyframe(image, pose, prior, config),
             "photometric": fj.init_keyframe(
-                image, pose, photometric_prior, config,
-                previous=previous and previous.states["photometric"], intrinsics=k,
+                image,
+                pose,
+                photometric_prior,
+                config,
+                previous=previous and previous.states["photometric"],
+                intrinsics=k,
             ),
             "fused": fj.init_keyframe(
                 image, pose, prior, config, previous=previous and previous.states["fused"], intrinsics=k
@@ -124,16 +132,29 @@ class _Keyframe:
                 continue
             spec = (volume, regulariser, init, solver)
             if spec not in cache:
-                e = fj.extract(self.states[volume], self.frame.intrinsics, self.config, regulariser, init, solver)
+                e = fj.extract(
+                    self.states[volume], self.frame.intrinsics, self.config, regulariser, init, solver
+                )
                 cache[spec] = np.asarray(e.depth)
             depths[key] = cache[spec]
             metrics[key] = depth_metrics(cache[spec], gt)
             sums[key] = error_sums(cache[spec], gt)
         for name in ("network", "photometric", "fused"):
-            depths[("argmax", name)] = np.asarray(fj.argmax_depth(self.states[name].probabilities, self.config))
+            depths[("argmax", name)] = np.asarray(
+                fj.argmax_depth(self.states[name].probabilities, self.config)
+            )
         volumes = {n: np.asarray(s.probabilities)[pixels[:, 0], pixels[:, 1]] for n, s in self.states.items()}
         return KeyframeResult(
-            self.index, self.frame.name, self.frames_fused, metrics, sums, self.frame.image, gt, depths, pixels, volumes
+            self.index,
+            self.frame.name,
+            self.frames_fused,
+            metrics,
+            sums,
+            self.frame.image,
+            gt,
+            depths,
+            pixels,
+            volumes,
         )
 
 

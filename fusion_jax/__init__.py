@@ -23,8 +23,8 @@ from ._mapper import (
     add_frame,
     as_pose,
     extract,
-    inlier_fraction,
     init_keyframe,
+    inlier_fraction,
     needs_new_keyframe,
 )
 from ._occupancy import (
@@ -33,7 +33,14 @@ from ._occupancy import (
     warp_distribution,
     warp_occupancy,
 )
-from ._photometric import patch_ssd, photometric_cost_volume, photometric_log_likelihood, warp_coordinates
+from ._photometric import (
+    normalised_cost_volume,
+    patch_ssd,
+    photometric_cost_volume,
+    photometric_log_likelihood,
+    photometric_logits,
+    warp_coordinates,
+)
 from ._prior import Prior, constant_prior, uniform_prior
 from ._regularisers import normal_cost, normal_residuals, tv_cost
 
@@ -69,10 +76,12 @@ __all__ = [
     "normal_cost",
     "normal_residuals",
     "normalise_image",
+    "normalised_cost_volume",
     "occupancy_to_distribution",
     "patch_ssd",
     "photometric_cost_volume",
     "photometric_log_likelihood",
+    "photometric_logits",
     "pose_from_matrix",
     "relative_pose",
     "tv_cost",

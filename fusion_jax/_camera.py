@@ -34,7 +34,9 @@ class Intrinsics(eqx.Module):
         """K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]."""
         z = jnp.zeros_like(self.fx)
         o = jnp.ones_like(self.fx)
-        return jnp.stack([jnp.stack([self.fx, z, self.cx]), jnp.stack([z, self.fy, self.cy]), jnp.stack([z, z, o])])
+        return jnp.stack(
+            [jnp.stack([self.fx, z, self.cx]), jnp.stack([z, self.fy, self.cy]), jnp.stack([z, z, o])]
+        )
 
     def scaled(self, sx: float, sy: float) -> Intrinsics:
         """Intrinsics after resizing the image by (sx, sy), e.g. 640x480 -> 256x192 is (0.4, 0.4).
@@ -45,10 +47,14 @@ class Intrinsics(eqx.Module):
 
     def rays(self, height: int, width: int) -> Float[Array, "H W 3"]:
         """K^-1 [u, v, 1] for every pixel: the ray whose z component is 1."""
-        v, u = jnp.meshgrid(jnp.arange(height, dtype=jnp.float32), jnp.arange(width, dtype=jnp.float32), indexing="ij")
+        v, u = jnp.meshgrid(
+            jnp.arange(height, dtype=jnp.float32), jnp.arange(width, dtype=jnp.float32), indexing="ij"
+        )
         return jnp.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, jnp.ones_like(u)], axis=-1)
 
-    def project(self, points: Float[Array, "*shape 3"]) -> tuple[Float[Array, "*shape 2"], Float[Array, "*shape"]]:
+    def project(
+        self, points: Float[Array, "*shape 3"]
+    ) -> tuple[Float[Array, "*shape 2"], Float[Array, "*shape"]]:
         """Pixel coordinates (u, v) and depth z of camera-frame points; z <= 0 gives garbage uv (mask it)."""
         z = points[..., 2]
         safe_z = jnp.where(jnp.abs(z) > 1e-9, z, 1e-9)

@@ -65,7 +65,9 @@ def expected_depth(probabilities: Float[Array, "H W K"], config: FusionConfig) -
     return jnp.sum(p * bin_depths(config), axis=-1)
 
 
-def initial_depth(probabilities: Float[Array, "H W K"], config: FusionConfig, init: Init) -> Float[Array, "H W"]:
+def initial_depth(
+    probabilities: Float[Array, "H W K"], config: FusionConfig, init: Init
+) -> Float[Array, "H W"]:
     """The optimiser's starting point: ``argmax_depth`` or ``expected_depth``."""
     if init == "argmax":
         return argmax_depth(probabilities, config)
@@ -178,7 +180,9 @@ def extract_depth(
     # on the Jacobi-scaled Hessian, positive definite at a strict minimum) is well posed.
     def cost_u(u, args):
         log_p_, normals_, boundaries_, rays_, scale_ = args
-        return extraction_cost(z_depth + scale_ * u, log_p_, normals_, boundaries_, rays_, config, regulariser)
+        return extraction_cost(
+            z_depth + scale_ * u, log_p_, normals_, boundaries_, rays_, config, regulariser
+        )
 
     polish = optx.minimise(
         cost_u,

@@ -29,7 +29,9 @@ class BilinearTaps:
         return top * (1 - fv) + bottom * fv
 
 
-def bilinear_taps(u: Float[Array, "*shape"], v: Float[Array, "*shape"], height: int, width: int) -> BilinearTaps:
+def bilinear_taps(
+    u: Float[Array, "*shape"], v: Float[Array, "*shape"], height: int, width: int
+) -> BilinearTaps:
     """Bilinear taps at continuous pixel coordinates (u right, v down; pixel centres at integers).
 
     ``valid`` is True where (u, v) lies inside [0, W-1] x [0, H-1]; outside, coordinates are clamped

@@ -46,7 +46,9 @@ def kde_log_pdf_from_log(
     log_probabilities: Float[Array, "*pixels K"], depth: Float[Array, "*pixels"], config: FusionConfig
 ) -> Float[Array, "*pixels"]:
     """log f_i(d_i) from precomputed log p (so an optimiser takes the log once, not every step)."""
-    return _log_kernel_sum(log_probabilities, depth, config) - jnp.log(config.kde_sigma * jnp.sqrt(2.0 * jnp.pi))
+    return _log_kernel_sum(log_probabilities, depth, config) - jnp.log(
+        config.kde_sigma * jnp.sqrt(2.0 * jnp.pi)
+    )
 
 
 def kde_log_pdf(

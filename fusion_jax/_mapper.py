@@ -13,7 +13,6 @@ config is static) and differentiable in the images, poses and prior.
 from __future__ import annotations
 
 import equinox as eqx
-
 import jax.numpy as jnp
 import jaxlie
 from jaxtyping import Array, Float, Int
@@ -25,7 +24,7 @@ from ._extraction import Extraction, Init, Regulariser, Solver, argmax_depth, ex
 from ._fusion import fuse, fuse_log_likelihood
 from ._image import normalise_image
 from ._occupancy import warp_distribution
-from ._photometric import patch_ssd, photometric_cost_volume, photometric_log_likelihood
+from ._photometric import normalised_cost_volume, patch_ssd, photometric_logits
 from ._prior import Prior
 
 
@@ -52,7 +51,9 @@ def _check_image(image, name: str, config: FusionConfig):
 
 
 def _check_prior(prior: Prior, config: FusionConfig) -> Prior:
-    check_array(prior.probabilities, "prior.probabilities", shape=(config.height, config.width, config.num_bins))
+    check_array(
+        prior.probabilities, "prior.probabilities", shape=(config.height, config.width, config.num_bins)
+    )
     return prior
 
 
@@ -84,38 +85,49 @@ def init_keyframe(
     return _init_keyframe(image, pose, prior, config, previous, intrinsics)
 
 
+_normalise = eqx.filter_jit(normalise_image)  # its own jit: see normalised_cost_volume
+
+
 @eqx.filter_jit
-def _add_frame(state, image, pose, intrinsics, config):
+def _add_frame(state, keyframe_normalised, reference_normalised, pose, intrinsics, config):
     reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
-    ssd, valid = photometric_cost_volume(state.image, image, intrinsics, reference_from_keyframe, config)
-    log_likelihood = photometric_log_likelihood(ssd, valid, config)
-    probabilities = fuse_log_likelihood(state.probabilities, log_likelihood, config)
+    ssd, valid = normalised_cost_volume(
+        keyframe_normalised, reference_normalised, intrinsics, reference_from_keyframe, config
+    )
+    # Renormalisation per ray makes the likelihood's own normalisation redundant: fuse the logits.
+    probabilities = fuse_log_likelihood(state.probabilities, photometric_logits(ssd, valid, config), config)
     return eqx.tree_at(
         lambda s: (s.probabilities, s.frames_fused), state, (probabilities, state.frames_fused + 1)
     )
 
 
 def add_frame(
-    state: KeyframeState, image: Float[Array, "H W 3"], world_from_camera, intrinsics: Intrinsics, config: FusionConfig
+    state: KeyframeState,
+    image: Float[Array, "H W 3"],
+    world_from_camera,
+    intrinsics: Intrinsics,
+    config: FusionConfig,
 ) -> KeyframeState:
     """Fuse one reference frame's photometric likelihood into the keyframe volume."""
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
-    return _add_frame(state, image, pose, intrinsics, config)
+    return _add_frame(state, _normalise(state.image), _normalise(image), pose, intrinsics, config)
 
 
 @eqx.filter_jit
-def _inlier_fraction(state, image, pose, intrinsics, config):
+def _inlier_fraction(state, keyframe_normalised, reference_normalised, pose, intrinsics, config):
     reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
     depth = argmax_depth(state.probabilities, config)
-    ssd, ok = patch_ssd(
-        normalise_image(state.image), normalise_image(image), depth, intrinsics, reference_from_keyframe
-    )
+    ssd, ok = patch_ssd(keyframe_normalised, reference_normalised, depth, intrinsics, reference_from_keyframe)
     return jnp.mean(ok & (ssd < config.inlier_ssd))
 
 
 def inlier_fraction(
-    state: KeyframeState, image: Float[Array, "H W 3"], world_from_camera, intrinsics: Intrinsics, config: FusionConfig
+    state: KeyframeState,
+    image: Float[Array, "H W 3"],
+    world_from_camera,
+    intrinsics: Intrinsics,
+    config: FusionConfig,
 ) -> Float[Array, ""]:
     """Fraction of keyframe pixels that are inliers in this frame.
 
@@ -124,7 +136,7 @@ def inlier_fraction(
     """
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
-    return _inlier_fraction(state, image, pose, intrinsics, config)
+    return _inlier_fraction(state, _normalise(state.image), _normalise(image), pose, intrinsics, config)
 
 
 def needs_new_keyframe(fraction, config: FusionConfig) -> bool:

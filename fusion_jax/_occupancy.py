@@ -36,7 +36,9 @@ def distribution_to_occupancy(probabilities: Float[Array, "*pixels K"]) -> Float
     return jnp.clip(probabilities + 0.5 * before, 0.0, 1.0)
 
 
-def occupancy_to_distribution(occupancy: Float[Array, "*pixels K"], config: FusionConfig) -> Float[Array, "*pixels K"]:
+def occupancy_to_distribution(
+    occupancy: Float[Array, "*pixels K"], config: FusionConfig
+) -> Float[Array, "*pixels K"]:
     """p_k proportional to prod_{j<k} (1 - S_j) S_k, in log space and renormalised per ray."""
     log_free = safe_log(1.0 - occupancy, config)
     log_free_before = jnp.cumsum(log_free, axis=-1) - log_free

@@ -81,26 +81,51 @@ def photometric_cost_volume(
     reference_from_keyframe: jaxlie.SE3,
     config: FusionConfig,
 ) -> tuple[Float[Array, "H W K"], Bool[Array, "H W K"]]:
-    """SSD_k(u) for every keyframe pixel and bin midpoint depth, with its validity mask.
+    """SSD_k(u) for every keyframe pixel and bin midpoint depth, with its validity mask."""
+    return normalised_cost_volume(
+        normalise_image(keyframe_image),
+        normalise_image(reference_image),
+        intrinsics,
+        reference_from_keyframe,
+        config,
+    )
+
+
+def normalised_cost_volume(
+    keyframe_normalised: Float[Array, "H W C"],
+    reference_normalised: Float[Array, "H W C"],
+    intrinsics: Intrinsics,
+    reference_from_keyframe: jaxlie.SE3,
+    config: FusionConfig,
+) -> tuple[Float[Array, "H W K"], Bool[Array, "H W K"]]:
+    """``photometric_cost_volume`` of already-normalised images.
 
     Computed for all pixels and bins at once in (H, W, K) layout (vectorised over pixels and bins;
-    building planes with vmap and transposing costs more than the whole warp on CPU)."""
-    kf = normalise_image(keyframe_image)
-    ref = normalise_image(reference_image)
-    h, w = kf.shape[:2]
-    depth = jnp.broadcast_to(bin_depths(config).astype(kf.dtype), (h, w, config.num_bins))
-    return patch_ssd(kf, ref, depth, intrinsics, reference_from_keyframe)
+    building planes with vmap and transposing costs more than the whole warp on CPU). The mapper
+    normalises in a separate jit: compiled together with the normalisation, XLA:CPU runs this
+    kernel about 2x slower (measured at 256x192x64)."""
+    h, w = keyframe_normalised.shape[:2]
+    depth = jnp.broadcast_to(bin_depths(config).astype(keyframe_normalised.dtype), (h, w, config.num_bins))
+    return patch_ssd(keyframe_normalised, reference_normalised, depth, intrinsics, reference_from_keyframe)
 
 
-def photometric_log_likelihood(
+def photometric_logits(
     ssd: Float[Array, "H W K"], valid: Bool[Array, "H W K"], config: FusionConfig
 ) -> Float[Array, "H W K"]:
-    """log p_RF = log softmax_k(-SSD_k / T), with the neutral factor for invalid bins and rays."""
+    """-SSD_k / T per bin, with the neutral value (the ray's log-mean likelihood over its valid bins)
+    for invalid bins and 0 for rays with no valid bin: the photometric log-likelihood up to a per-ray
+    constant, which fusion's renormalisation removes (so the mapper skips the log-softmax)."""
     logits = -ssd / config.photometric_temperature
     count = jnp.sum(valid, axis=-1, keepdims=True)
     log_mean = jax.nn.logsumexp(jnp.where(valid, logits, _NEG), axis=-1, keepdims=True) - jnp.log(
         jnp.maximum(count, 1)
     )
     logits = jnp.where(valid, logits, log_mean)
-    logits = jnp.where(count > 0, logits, 0.0)
-    return jax.nn.log_softmax(logits, axis=-1)
+    return jnp.where(count > 0, logits, 0.0)
+
+
+def photometric_log_likelihood(
+    ssd: Float[Array, "H W K"], valid: Bool[Array, "H W K"], config: FusionConfig
+) -> Float[Array, "H W K"]:
+    """log p_RF = log softmax_k(-SSD_k / T), with the neutral factor for invalid bins and rays."""
+    return jax.nn.log_softmax(photometric_logits(ssd, valid, config), axis=-1)

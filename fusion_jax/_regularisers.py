@@ -50,7 +50,10 @@ def normal_cost(
 
 
 def normal_cost_diagonal(
-    normals: Float[Array, "H W 3"], boundaries: Float[Array, "H W"], rays: Float[Array, "H W 3"], config: FusionConfig
+    normals: Float[Array, "H W 3"],
+    boundaries: Float[Array, "H W"],
+    rays: Float[Array, "H W 3"],
+    config: FusionConfig,
 ) -> Float[Array, "H W"]:
     """The diagonal of the (constant) Hessian of c_n: sum over the terms touching d_j of 2 a_j^2.
 

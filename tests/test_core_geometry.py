@@ -4,9 +4,9 @@ import jax.numpy as jnp
 import jaxlie
 import numpy as np
 import pytest
+from _scenes import look_pose
 
 import fusion_jax as fj
-from _scenes import look_pose
 
 
 def test_bins_are_log_uniform_with_geometric_midpoints():

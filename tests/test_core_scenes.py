@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import jaxlie
 import numpy as np
 import pytest
+from _scenes import Plane, intrinsics_for, look_pose, small_config
 
 import fusion_jax as fj
-from _scenes import Plane, intrinsics_for, look_pose, small_config
 
 POSES = [look_pose([0, 0, 0]), look_pose([0.12, 0.0, 0.0]), look_pose([-0.06, 0.09, 0.03], (1.5, 2.0, 0.0))]
 
@@ -48,7 +48,9 @@ def tilted():
     _, depth, normals = plane.render(POSES[0], k, 48, 64)
     state = fused_volume(plane, cfg, k)
     prior = fj.Prior(state.probabilities, jnp.asarray(normals), jnp.zeros((48, 64)))
-    state = fj.KeyframeState(state.image, state.world_from_keyframe, state.probabilities, prior, state.frames_fused)
+    state = fj.KeyframeState(
+        state.image, state.world_from_keyframe, state.probabilities, prior, state.frames_fused
+    )
     return cfg, k, jnp.asarray(depth), state
 
 
@@ -86,7 +88,9 @@ def _fd(f, x, eps):
     for i in range(x.size):
         e = np.zeros_like(x)
         e.flat[i] = eps
-        g.flat[i] = (float(f(jnp.asarray(x + e, jnp.float32))) - float(f(jnp.asarray(x - e, jnp.float32)))) / (2 * eps)
+        g.flat[i] = (
+            float(f(jnp.asarray(x + e, jnp.float32))) - float(f(jnp.asarray(x - e, jnp.float32)))
+        ) / (2 * eps)
     return g
 
 
@@ -116,6 +120,7 @@ def test_grad_of_fused_volume_wrt_pose_and_prior_matches_finite_differences():
     # A few prior entries.
     idx = [(3, 4, 10), (9, 12, 20), (15, 20, 5)]
     for i in idx:
+
         def f(x, i=i):
             return loss(t0, logits0.at[i].set(x[0]))
 
@@ -135,11 +140,15 @@ def test_grad_through_extraction_matches_finite_differences():
     _, depth, normals = plane.render(POSES[0], k, 9, 12)
     rng = np.random.default_rng(1)
     centre = np.asarray(fj.depth_to_bin(jnp.asarray(depth), cfg))
-    logits0 = jnp.asarray(-0.5 * (np.arange(32) - centre[..., None]) ** 2 / 4 + rng.normal(size=(9, 12, 32)) * 0.1)
+    logits0 = jnp.asarray(
+        -0.5 * (np.arange(32) - centre[..., None]) ** 2 / 4 + rng.normal(size=(9, 12, 32)) * 0.1
+    )
 
     def loss(logits, solver):
         p = jax.nn.softmax(logits, -1)
-        e = fj.extract_depth(p, jnp.asarray(normals), jnp.zeros((9, 12)), k, cfg, regulariser="none", solver=solver)
+        e = fj.extract_depth(
+            p, jnp.asarray(normals), jnp.zeros((9, 12)), k, cfg, regulariser="none", solver=solver
+        )
         return jnp.mean(e.depth)
 
     g_gd = jax.grad(loss)(logits0, "gd")
@@ -170,7 +179,9 @@ def test_bad_input_names_the_argument():
         fj.add_frame(state, img, bad_pose, k, cfg)
     with pytest.raises(ValueError, match=r"world_from_camera: got shape \(3, 4\), need \(4, 4\)"):
         fj.add_frame(state, img, np.eye(4)[:3], k, cfg)
-    with pytest.raises(ValueError, match=r"prior.probabilities: got shape \(12, 16, 64\), need \(12, 16, 32\)"):
+    with pytest.raises(
+        ValueError, match=r"prior.probabilities: got shape \(12, 16, 64\), need \(12, 16, 32\)"
+    ):
         fj.init_keyframe(img, np.eye(4), prior, small_config(16, 12, num_bins=32))
     with pytest.raises(ValueError, match="regulariser: got 'l2'"):
         fj.extract(state, k, cfg, "l2")

@@ -4,11 +4,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _scenes import Plane, intrinsics_for, look_pose, small_config
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import fusion_jax as fj
-from _scenes import Plane, intrinsics_for, look_pose, small_config
 
 CFG = small_config(8, 6, num_bins=16)
 
@@ -104,7 +104,9 @@ def test_identity_warp_reproduces_occupancy_and_volume():
     np.testing.assert_allclose(np.asarray(warped), np.asarray(occ), atol=1e-5)
     bins = np.random.default_rng(1).integers(0, 32, size=(12, 16))
     p = jax.nn.one_hot(bins, 32)
-    np.testing.assert_allclose(np.asarray(fj.warp_distribution(p, k, fj.as_pose(np.eye(4)), cfg)), p, atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(fj.warp_distribution(p, k, fj.as_pose(np.eye(4)), cfg)), p, atol=1e-5
+    )
 
 
 def test_warp_of_a_plane_moves_its_depth_consistently():
@@ -148,7 +150,11 @@ def test_photometric_update_keeps_volume_valid(sharpness):
     prior = fj.Prior(random_volume(1, (24, 32, 64), sharpness), jnp.zeros((24, 32, 3)), jnp.zeros((24, 32)))
     state = fj.init_keyframe(img, np.eye(4), prior, cfg)
     # A far pose: most samples land outside the image; a flat image: zero variance.
-    for pose, ref in [(look_pose([0.05, 0, 0]), img), (look_pose([40, 0, 0]), img), (np.eye(4), img * 0 + 0.5)]:
+    for pose, ref in [
+        (look_pose([0.05, 0, 0]), img),
+        (look_pose([40, 0, 0]), img),
+        (np.eye(4), img * 0 + 0.5),
+    ]:
         state = fj.add_frame(state, ref, pose, k, cfg)
         assert_valid_volume(state.probabilities)
     assert int(state.frames_fused) == 3
