@@ -87,7 +87,7 @@ def markdown_tables(result: EvaluationResult, sequence: str) -> str:
             line += f"| {m['delta1']:.3f} | {m['rmse_log']:.3f} |"
             if paper:
                 ref = paper.get((table, row))
-                line += " | ".join(f" {v:.3f}" for v in ref) + " |" if ref else " - | - | - |"
+                line += " " + " | ".join(f"{v:.3f}" for v in ref) + " |" if ref else " - | - | - |"
             lines.append(line)
         lines.append("")
     return "\n".join(lines)
