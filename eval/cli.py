@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import re
 import sys
@@ -49,6 +50,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results", help="results folder (default: results)")
     p.add_argument("--prior", default="network", choices=("network", "uniform"), help="keyframe prior source")
     p.add_argument("--checkpoint", default=None, help="network checkpoint file (default: the shipped one)")
+    p.add_argument(
+        "--lambda-normal",
+        type=float,
+        default=None,
+        help="normal-term weight (default: the network's calibrated value, else the paper's 1e7)",
+    )
     p.add_argument("--no-download", action="store_true", help="never download a missing TUM sequence")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -101,10 +108,15 @@ def main(argv=None) -> int:
     try:
         name, sequence = load_sequence(args, config)
         prior_source = make_prior_source(args.prior, config, args.checkpoint)
+        if args.lambda_normal is not None:
+            config = dataclasses.replace(config, lambda_normal=args.lambda_normal)
+        elif prior_source.lambda_normal is not None:
+            config = dataclasses.replace(config, lambda_normal=prior_source.lambda_normal)
     except (DataError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     result = evaluate_sequence(sequence.frames, prior_source, config, progress=not args.no_progress)
+    result.lambda_normal = config.lambda_normal
     out = write_report(result, name, config, Path(args.out) / re.sub(r"[^A-Za-z0-9_.-]", "_", name))
     print(markdown_tables(result, name))
     dropped = ", ".join(f"{k}: {v}" for k, v in sequence.dropped.items() if v) or "none"

@@ -14,6 +14,8 @@ class PriorSource:
     """``source(image) -> Prior``; ``name`` says which in the tables and metrics.json."""
 
     name: str = "uniform"
+    # The normal-term weight that suits this source's normals (None: keep the config's, the paper's 1e7).
+    lambda_normal: float | None = None
 
     def __init__(self, config: fj.FusionConfig):
         self.config = config
@@ -31,7 +33,7 @@ class NetworkPriorSource(PriorSource):
 
     def __init__(self, config: fj.FusionConfig, checkpoint: str | Path | None = None):
         super().__init__(config)
-        from fusion_jax.network import CheckpointError, PriorNetwork
+        from fusion_jax.network import DEFAULT_CHECKPOINT, CheckpointError, PriorNetwork
 
         try:
             self.network = PriorNetwork.from_checkpoint(checkpoint)
@@ -39,10 +41,10 @@ class NetworkPriorSource(PriorSource):
         except CheckpointError as e:
             raise DataError(str(e)) from None
         meta = self.network.metadata
-        self.name = (
-            f"network:{meta.get('backbone', '?')}:{Path(meta.get('file', checkpoint or 'default')).name}"
-        )
+        self.name = f"network:{meta.get('backbone', '?')}:{Path(checkpoint or DEFAULT_CHECKPOINT).name}"
         self.histogram = jnp.asarray(self.network.mean_distribution)
+        if "lambda_normal" in meta:  # written by `python -m train.calibrate`
+            self.lambda_normal = float(meta["lambda_normal"])
 
     def __call__(self, image) -> fj.Prior:
         return self.network.predict(image)

@@ -72,7 +72,8 @@ def markdown_tables(result: EvaluationResult, sequence: str) -> str:
         f"# {sequence}: {len(result.keyframes)} keyframes, {result.frames} frames, "
         f"wall time {result.wall_time_s:.1f} s",
         "",
-        f"Prior: `{result.prior}`. Metrics are averaged over keyframes (pooled figures in metrics.json).",
+        f"Prior: `{result.prior}`; normal-term weight lambda = {result.lambda_normal:g}. "
+        "Metrics are averaged over keyframes (pooled figures in metrics.json).",
         "",
     ]
     for table in ("fusion", "regularisation", "warping"):
@@ -99,6 +100,7 @@ def metrics_json(result: EvaluationResult, sequence: str) -> dict:
         keyframes=len(result.keyframes),
         frames=result.frames,
         prior=result.prior,
+        lambda_normal=result.lambda_normal,
         sequence=sequence,
         wall_time_s=result.wall_time_s,
         averaging="mean over keyframes of per-keyframe metrics; 'pooled' holds all valid pixels together",

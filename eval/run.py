@@ -68,6 +68,7 @@ class EvaluationResult:
     frames: int
     wall_time_s: float
     prior: str
+    lambda_normal: float | None = None
 
     def rows(self, table: str) -> list[str]:
         """The rows of ``table`` that every keyframe has (no "constant" row without a histogram)."""

@@ -1,7 +1,8 @@
 """The single-file checkpoint format of the shipped prior network.
 
 One msgpack file (``flax.serialization``) holding
-``{"format": "fusion_jax.prior_net", "version": 1, "metadata": <JSON text>, "variables": {"params", "batch_stats"}}``.
+``{"format": "fusion_jax.prior_net", "version": 1, "metadata": <JSON text>,
+"variables": {"params", "batch_stats"}}``.
 The metadata records the architecture (backbone, num_bins, bottleneck/decoder widths), the depth
 range and resolution, the training data and steps, the training set's mean bin histogram (for
 ``constant_prior``) and validation metrics. Written atomically (temp file + rename).
@@ -45,7 +46,7 @@ def _to_numpy(tree):
 
 
 def save_checkpoint(path: str | os.PathLike, variables: dict, metadata: dict) -> Path:
-    """Write ``{params, batch_stats}`` and ``metadata`` (must contain the ARCH_KEYS) to one file atomically."""
+    """Write ``{params, batch_stats}`` and ``metadata`` (with the ARCH_KEYS) to one file atomically."""
     missing = [k for k in ARCH_KEYS if k not in metadata]
     if missing:
         raise ValueError(f"checkpoint metadata lacks {', '.join(missing)}")
@@ -55,7 +56,10 @@ def save_checkpoint(path: str | os.PathLike, variables: dict, metadata: dict) ->
         "format": FORMAT,
         "version": VERSION,
         "metadata": json.dumps(meta, sort_keys=True),
-        "variables": {"params": _to_numpy(variables["params"]), "batch_stats": _to_numpy(variables["batch_stats"])},
+        "variables": {
+            "params": _to_numpy(variables["params"]),
+            "batch_stats": _to_numpy(variables["batch_stats"]),
+        },
     }
     data = flax.serialization.msgpack_serialize(payload)
     path = Path(path)
@@ -66,6 +70,9 @@ def save_checkpoint(path: str | os.PathLike, variables: dict, metadata: dict) ->
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a shipped file should be world-readable
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -100,7 +107,9 @@ def load_checkpoint(path: str | os.PathLike, *, expected: dict | None = None) ->
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a fusion_jax prior-network checkpoint")
     if payload.get("version") != VERSION:
-        raise CheckpointError(f"{path}: checkpoint version {payload.get('version')}, this code reads {VERSION}")
+        raise CheckpointError(
+            f"{path}: checkpoint version {payload.get('version')}, this code reads {VERSION}"
+        )
     try:
         meta = json.loads(payload["metadata"])
         variables = payload["variables"]
@@ -145,4 +154,3 @@ def _check_shapes(path: Path, meta: dict, variables: dict) -> None:
                 raise CheckpointError(f"{path}: {coll} {key} in file is not in the {meta['backbone']} model")
             if ws[key] != hs[key]:
                 raise CheckpointError(f"{path}: {coll} {key} has shape {hs[key]} in file, {ws[key]} expected")
-

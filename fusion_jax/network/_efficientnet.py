@@ -45,8 +45,16 @@ class MBConv(nn.Module):
         y = x
         if self.expand != 1:
             y = ConvBN(hidden, 1, act=relu6, bn_eps=1e-3, bn_momentum=0.99, name="expand")(y, train)
-        y = ConvBN(hidden, self.kernel, self.stride, groups=hidden, act=relu6, bn_eps=1e-3, bn_momentum=0.99,
-                   name="depthwise")(y, train)
+        y = ConvBN(
+            hidden,
+            self.kernel,
+            self.stride,
+            groups=hidden,
+            act=relu6,
+            bn_eps=1e-3,
+            bn_momentum=0.99,
+            name="depthwise",
+        )(y, train)
         y = ConvBN(self.features, 1, act=None, bn_eps=1e-3, bn_momentum=0.99, name="project")(y, train)
         if self.stride == 1 and self.in_features == self.features:
             y = y + x
@@ -64,7 +72,9 @@ class EfficientNetLite0Encoder(nn.Module):
         idx = 0
         for kernel, stride, expand, out_ch, repeats in LITE0_STAGES:
             for r in range(repeats):
-                x = MBConv(in_ch, out_ch, kernel, stride if r == 0 else 1, expand, name=f"block{idx}")(x, train)
+                x = MBConv(in_ch, out_ch, kernel, stride if r == 0 else 1, expand, name=f"block{idx}")(
+                    x, train
+                )
                 in_ch = out_ch
                 if idx in FEATURE_BLOCKS:
                     feats.append(x)

@@ -53,5 +53,7 @@ class ConvBN(nn.Module):
             use_bias=False,
             name="conv",
         )(x)
-        x = nn.BatchNorm(use_running_average=not train, momentum=self.bn_momentum, epsilon=self.bn_eps, name="bn")(x)
+        x = nn.BatchNorm(
+            use_running_average=not train, momentum=self.bn_momentum, epsilon=self.bn_eps, name="bn"
+        )(x)
         return self.act(x) if self.act is not None else x

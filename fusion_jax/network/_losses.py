@@ -56,16 +56,15 @@ def normal_loss(
 def balanced_bce_loss(
     logits: Float[Array, "*s"], target: Float[Array, "*s"], valid: Bool[Array, "*s"]
 ) -> Float[Array, ""]:
-    """Class-balanced binary cross-entropy (HED-style) for (soft) boundary targets in [0, 1].
+    """Class-balanced binary cross-entropy for (soft) boundary targets in [0, 1].
 
-    Positives are weighted by the fraction of negatives and vice versa (over the valid pixels of the
-    batch), so the rare boundary class is not ignored; the result is scaled so that a 50/50 batch
-    gives the plain BCE.
+    The mean BCE over the boundary pixels and the mean over the non-boundary pixels (valid ones, soft
+    targets weighting each pixel into both classes), averaged: 0.5 (mean_pos + mean_neg). The rare
+    boundary class counts as much as the rest, and the loss keeps its O(1) scale (log 2 for logits 0)
+    whatever the class ratio.
     """
     w = valid.astype(logits.dtype)
-    pos = jnp.sum(target * w) / jnp.maximum(jnp.sum(w), 1.0)
-    pos = jnp.clip(pos, 1e-3, 1.0 - 1e-3)
-    log_p = jax.nn.log_sigmoid(logits)
-    log_q = jax.nn.log_sigmoid(-logits)
-    per = -2.0 * ((1.0 - pos) * target * log_p + pos * (1.0 - target) * log_q)
-    return _masked_mean(per, valid)
+    wp, wn = target * w, (1.0 - target) * w
+    pos = jnp.sum(wp * -jax.nn.log_sigmoid(logits)) / jnp.maximum(jnp.sum(wp), 1e-6)
+    neg = jnp.sum(wn * -jax.nn.log_sigmoid(-logits)) / jnp.maximum(jnp.sum(wn), 1e-6)
+    return 0.5 * (pos + neg)

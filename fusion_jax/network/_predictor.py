@@ -37,7 +37,10 @@ class PriorNetwork:
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike | None = None) -> PriorNetwork:
         """Load a checkpoint file; None = the shipped default in fusion_jax/assets/."""
-        return cls(load_checkpoint(DEFAULT_CHECKPOINT if path is None else path))
+        path = Path(DEFAULT_CHECKPOINT if path is None else path)
+        net = cls(load_checkpoint(path))
+        net.metadata = net.metadata | {"file": str(path)}
+        return net
 
     @property
     def config(self) -> FusionConfig:
@@ -56,7 +59,9 @@ class PriorNetwork:
         mine = self.config
         for k in ("num_bins", "min_depth", "max_depth"):
             if not np.isclose(getattr(config, k), getattr(mine, k)):
-                raise CheckpointError(f"network was trained with {k}={getattr(mine, k)}, config has {getattr(config, k)}")
+                raise CheckpointError(
+                    f"network was trained with {k}={getattr(mine, k)}, config has {getattr(config, k)}"
+                )
 
     @property
     def mean_distribution(self) -> Float[np.ndarray, " K"]:
@@ -77,8 +82,10 @@ class PriorNetwork:
         if image.ndim != 3 or image.shape[-1] != 3:
             raise ValueError(f"image must be (H, W, 3) RGB, got shape {image.shape}")
         out = self.outputs(image[None])
+        offset = float(self.metadata.get("boundary_logit_offset", 0.0))
         return Prior(
             jax.nn.softmax(out["logits"][0], axis=-1),
             out["normals"][0],
-            jax.nn.sigmoid(out["boundary_logits"][0]),
+            # The calibration offset of `python -m train.calibrate` (0 for an uncalibrated checkpoint).
+            jax.nn.sigmoid(out["boundary_logits"][0] + offset),
         )

@@ -80,7 +80,9 @@ class ResNetEncoder(nn.Module):
     def __call__(self, x: Float[Array, "B H W 3"], train: bool) -> list[Float[Array, "B h w C"]]:
         block = Bottleneck if self.depth == "resnet50" else BasicBlock
         x = nn.relu(_bn(train, "bn1")(_conv(64, 7, 2, 1, "conv1")(x)))
-        x = nn.max_pool(jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf), (3, 3), (2, 2))
+        x = nn.max_pool(
+            jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf), (3, 3), (2, 2)
+        )
         in_ch = 64
         dilation = 1
         for li, (n, width) in enumerate(zip(LAYERS[self.depth], WIDTHS, strict=True)):

@@ -1,0 +1,123 @@
+"""The single-file checkpoint: round trip, clear errors, and PriorNetwork predictions."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fusion_jax import FusionConfig, Prior
+from fusion_jax.network import (
+    DEFAULT_CHECKPOINT,
+    CheckpointError,
+    DepthPriorNet,
+    PriorNetwork,
+    load_checkpoint,
+    save_checkpoint,
+)
+
+ARCH = {
+    "backbone": "efficientnet_lite0",
+    "num_bins": 16,
+    "bottleneck_features": 16,
+    "decoder_features": [8, 8, 8],
+}
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    model = DepthPriorNet(
+        backbone="efficientnet_lite0", num_bins=16, bottleneck_features=16, decoder_features=(8, 8, 8)
+    )
+    v = jax.jit(model.init)(jax.random.PRNGKey(0), jnp.zeros((1, 48, 64, 3)))
+    v = jax.tree.map(np.asarray, {"params": v["params"], "batch_stats": v["batch_stats"]})
+    hist = np.linspace(1.0, 2.0, 16)
+    meta = ARCH | {
+        "min_depth": 0.1,
+        "max_depth": 12.0,
+        "width": 64,
+        "height": 48,
+        "steps": 3,
+        "mean_bin_histogram": list(hist / hist.sum()),
+        "validation": {"l1_rel_expected": 0.5},
+    }
+    return model, v, meta
+
+
+def test_round_trip(tiny, tmp_path):
+    _, v, meta = tiny
+    path = save_checkpoint(tmp_path / "c.msgpack", v, meta)
+    assert [p.name for p in tmp_path.iterdir()] == ["c.msgpack"]  # no temp file left behind
+    ck = load_checkpoint(path)
+    assert ck.metadata["backbone"] == "efficientnet_lite0" and ck.metadata["steps"] == 3
+    assert ck.metadata["decoder_features"] == (8, 8, 8)
+    a = jax.tree_util.tree_leaves_with_path(v)
+    b = dict(jax.tree_util.tree_leaves_with_path(ck.variables))
+    assert len(a) == len(b)
+    for k, x in a:
+        np.testing.assert_array_equal(b[k], x)
+
+
+def test_missing_and_truncated(tiny, tmp_path):
+    _, v, meta = tiny
+    with pytest.raises(CheckpointError, match="checkpoint not found: .*nope.msgpack"):
+        load_checkpoint(tmp_path / "nope.msgpack")
+    path = save_checkpoint(tmp_path / "c.msgpack", v, meta)
+    raw = path.read_bytes()
+    cut = tmp_path / "cut.msgpack"
+    cut.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(CheckpointError, match="cut.msgpack is truncated or corrupt") as e:
+        load_checkpoint(cut)
+    assert "\n" not in str(e.value) and isinstance(e.value, ValueError)
+    junk = tmp_path / "junk.msgpack"
+    junk.write_bytes(b"\x93\x01\x02\x03")
+    with pytest.raises(CheckpointError, match="not a fusion_jax prior-network checkpoint"):
+        load_checkpoint(junk)
+
+
+def test_other_architecture(tiny, tmp_path):
+    _, v, meta = tiny
+    path = save_checkpoint(tmp_path / "c.msgpack", v, meta | {"backbone": "resnet18"})
+    with pytest.raises(CheckpointError, match="backbone resnet18 in file, efficientnet_lite0 expected"):
+        load_checkpoint(path, expected={"backbone": "efficientnet_lite0"})
+    # Without an expectation the recorded architecture is checked against the parameters themselves.
+    with pytest.raises(CheckpointError, match="in file is not in the resnet18 model|missing from file"):
+        load_checkpoint(path)
+    path = save_checkpoint(tmp_path / "d.msgpack", v, meta | {"decoder_features": [8, 8, 4]})
+    with pytest.raises(
+        CheckpointError,
+        match=r"params boundary_head/kernel has shape \(1, 1, 8, 1\) in file, "
+        r"\(1, 1, 4, 1\) expected",
+    ):
+        load_checkpoint(path)
+
+
+def test_prior_network_predict(tiny, tmp_path):
+    _, v, meta = tiny
+    net = PriorNetwork.from_checkpoint(save_checkpoint(tmp_path / "c.msgpack", v, meta))
+    image = np.random.default_rng(0).random((48, 64, 3)).astype(np.float32)
+    prior = net.predict(image)
+    assert isinstance(prior, Prior)
+    assert prior.probabilities.shape == (48, 64, 16)
+    np.testing.assert_allclose(np.asarray(prior.probabilities.sum(-1)), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(prior.normals), axis=-1), 1.0, atol=1e-4)
+    b = np.asarray(prior.boundaries)
+    assert b.min() >= 0 and b.max() <= 1
+    assert net.config == FusionConfig(num_bins=16, width=64, height=48)
+    const = net.constant_prior()
+    np.testing.assert_allclose(np.asarray(const.probabilities[3, 5]), net.mean_distribution, rtol=1e-6)
+    with pytest.raises(ValueError, match=r"image must be \(H, W, 3\)"):
+        net.predict(image[..., 0])
+    with pytest.raises(CheckpointError, match="num_bins=16"):
+        net.check_config(FusionConfig())
+
+
+def test_shipped_checkpoint_loads():
+    assert DEFAULT_CHECKPOINT.is_file(), f"shipped checkpoint missing: {DEFAULT_CHECKPOINT}"
+    assert DEFAULT_CHECKPOINT.stat().st_size < 30 * 2**20
+    ck = load_checkpoint(DEFAULT_CHECKPOINT, expected={"backbone": "efficientnet_lite0", "num_bins": 64})
+    m = ck.metadata
+    assert (m["width"], m["height"], m["min_depth"], m["max_depth"]) == (256, 192, 0.1, 12.0)
+    hist = np.asarray(m["mean_bin_histogram"])
+    assert hist.shape == (64,) and abs(hist.sum() - 1) < 1e-4
+    assert m["steps"] > 0 and "l1_rel_expected" in m["validation"]
+    assert all(d["kind"] != "tum" for d in m["training_data"])

@@ -1,0 +1,58 @@
+"""Post-training calibration: the boundary offset matches the mask size to the truth, and predict uses it."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fusion_jax import FusionConfig
+from fusion_jax.data import load_tum, write_synthetic_sequence
+from fusion_jax.network import DepthPriorNet, PriorNetwork, load_checkpoint, save_checkpoint
+from train.calibrate import boundary_offset
+
+
+@pytest.fixture(scope="module")
+def network_and_frames(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("calib")
+    model = DepthPriorNet(backbone="tiny", num_bins=16, bottleneck_features=16, decoder_features=(8, 8, 8))
+    v = jax.jit(model.init)(jax.random.PRNGKey(0), jnp.zeros((1, 48, 64, 3)))
+    v = jax.tree.map(np.asarray, {"params": v["params"], "batch_stats": v["batch_stats"]})
+    meta = {
+        "backbone": "tiny",
+        "num_bins": 16,
+        "bottleneck_features": 16,
+        "decoder_features": [8, 8, 8],
+        "min_depth": 0.1,
+        "max_depth": 12.0,
+        "width": 64,
+        "height": 48,
+        "steps": 1,
+        "mean_bin_histogram": [1 / 16] * 16,
+        "validation": {},
+    }
+    path = save_checkpoint(tmp / "c.msgpack", v, meta)
+    cfg = FusionConfig(width=64, height=48, num_bins=16)
+    frames = load_tum(write_synthetic_sequence(tmp / "seq", seed=3, num_frames=3), config=cfg).frames
+    return path, frames
+
+
+def test_boundary_offset_matches_mask_size_and_predict_applies_it(network_and_frames):
+    path, frames = network_and_frames
+    ckpt = load_checkpoint(path)
+    net = PriorNetwork(ckpt)
+    offset, fraction = boundary_offset(net, frames)
+    assert 0.005 < fraction < 0.3
+    logits = np.concatenate(
+        [np.asarray(net.outputs(f.image[None])["boundary_logits"][0]).ravel() for f in frames]
+    )
+    masked = (1 / (1 + np.exp(-(logits + offset))) > 0.4).mean()
+    assert abs(masked - fraction) < 0.01
+    calibrated = PriorNetwork(
+        dataclasses.replace(ckpt, metadata=dict(ckpt.metadata, boundary_logit_offset=offset))
+    )
+    b0 = np.asarray(net.predict(frames[0].image).boundaries)
+    b1 = np.asarray(calibrated.predict(frames[0].image).boundaries)
+    expected = 1 / (1 + np.exp(-(np.log(b0 / (1 - b0)) + offset)))
+    np.testing.assert_allclose(b1, expected, atol=1e-4)

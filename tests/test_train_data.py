@@ -1,0 +1,83 @@
+"""Training data: --data parsing, synthetic seeds, deterministic augmented batches, prefetching."""
+
+import numpy as np
+import pytest
+
+from fusion_jax import FusionConfig
+from fusion_jax.data import DEFAULT_EVAL_SEED, DataError
+from train._data import BatchSampler, Prefetcher, SourceSpec, load_source, mean_bin_histogram, synthetic_seeds
+
+CFG = FusionConfig(num_bins=16, width=32, height=24)
+
+
+def test_source_spec_parse():
+    assert SourceSpec.parse("7scenes:../shared/data/7scenes/x:0.5") == SourceSpec(
+        "7scenes", "../shared/data/7scenes/x", 0.5
+    )
+    assert SourceSpec.parse("synthetic:8") == SourceSpec("synthetic", "8", 1.0)
+    assert SourceSpec.parse("scannet:/a:b") == SourceSpec("scannet", "/a:b", 1.0)  # non-numeric tail is path
+    for bad in ("tum:/x", "7scenes", "7scenes:/x:0", "synthetic:abc:1", "synthetic:0"):
+        with pytest.raises(ValueError):
+            SourceSpec.parse(bad)
+
+
+def test_synthetic_seeds_skip_eval_seed():
+    seeds = synthetic_seeds(DEFAULT_EVAL_SEED + 5)
+    assert DEFAULT_EVAL_SEED not in seeds and len(set(seeds)) == len(seeds) == DEFAULT_EVAL_SEED + 5
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    d = tmp_path_factory.mktemp("synth")
+    return load_source(SourceSpec("synthetic", "2", 1.0), CFG, synthetic_dir=d, synthetic_frames=5)
+
+
+def test_load_source_split_and_targets(synth):
+    assert len(synth.train) == 8 and len(synth.val) == 2  # last frame of each 5-frame sequence held out
+    assert synth.val.names[0].endswith(synth.val.names[0].split("/")[-1])
+    assert synth.train.images.dtype == np.uint8 and synth.train.images.shape == (8, 24, 32, 3)
+    n = synth.train.normals.astype(np.float32)
+    norm = np.linalg.norm(n, axis=-1)
+    assert np.all((np.abs(norm - 1) < 1e-2) | (norm == 0)) and (norm > 0).mean() > 0.9
+    hist = mean_bin_histogram([synth], CFG)
+    assert hist.shape == (16,) and abs(hist.sum() - 1) < 1e-5 and hist.max() < 1
+
+
+def test_batches_deterministic_and_augmented(synth):
+    s = BatchSampler([synth], batch_size=3, seed=7)
+    a, b, c = s.batch(5), s.batch(5), s.batch(6)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    assert not np.array_equal(a["image"], c["image"])
+    assert a["image"].shape == (3, 24, 32, 3) and a["image"].min() >= 0 and a["image"].max() <= 1
+    # Without augmentation the batch is exactly the stored frames; with it, flips negate normals' x.
+    plain = BatchSampler([synth], batch_size=3, seed=7, augment=False).batch(5)
+    depths = synth.train.depths
+    flipped = 0
+    for i in range(3):
+        j = int(np.argmin([np.abs(d - plain["depth"][i]).sum() for d in depths]))
+        np.testing.assert_array_equal(plain["depth"][i], depths[j])
+        if np.array_equal(a["depth"][i], depths[j][:, ::-1]) and not np.array_equal(
+            depths[j], depths[j][:, ::-1]
+        ):
+            flipped += 1
+            np.testing.assert_allclose(
+                a["normals"][i][..., 0], -synth.train.normals[j][:, ::-1, 0].astype(np.float32)
+            )
+    flips = [BatchSampler([synth], 1, 7).batch(t)["depth"][0] for t in range(20)]
+    assert 0 < sum(any(np.array_equal(f, d[:, ::-1]) for d in depths) for f in flips) < 20
+
+
+def test_prefetcher_in_order(synth):
+    s = BatchSampler([synth], batch_size=2, seed=1)
+    got = list(Prefetcher(s, start=3, stop=8, depth=3))
+    assert [step for step, _ in got] == [3, 4, 5, 6, 7]
+    np.testing.assert_array_equal(got[2][1]["image"], s.batch(5)["image"])
+
+
+def test_unusable_sources(tmp_path):
+    with pytest.raises(DataError, match="evaluation only"):
+        load_source(SourceSpec("7scenes", str(tmp_path / "tum" / "fr1_desk")), CFG)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DataError, match="empty"):
+        load_source(SourceSpec("7scenes", str(tmp_path / "empty")), CFG)

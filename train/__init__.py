@@ -1,0 +1,1 @@
+"""Training of the single-view prior network: ``python -m train --help``."""

@@ -1,0 +1,239 @@
+"""``python -m train``: train the single-view prior network and export its single-file checkpoint.
+
+Example (the shipped checkpoint):
+
+    python -m train --data 7scenes:../shared/data/7scenes/redkitchen_even500:1.0 --data synthetic:16:0.5 \\
+        --backbone efficientnet_lite0 --pretrained auto --steps 1200 --batch-size 4 \\
+        --workdir runs/lite0 --export fusion_jax/assets/prior_efficientnet_lite0.msgpack
+
+Misuse and unusable data exit 2 with one line. ``--resume`` continues from the latest orbax checkpoint in
+``--workdir`` at the same step with the same batches (they depend only on --seed and the step).
+TUM sequences are evaluation data and are refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from fusion_jax import FusionConfig
+from fusion_jax.data import DataError
+from fusion_jax.network import BACKBONES, CheckpointError, PretrainedError, load_checkpoint
+
+from ._data import DEFAULT_SYNTHETIC_DIR, SourceSpec, load_source, mean_bin_histogram
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _decoder(text: str) -> tuple[int, int, int]:
+    try:
+        v = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected three comma-separated ints, got {text!r}") from None
+    if len(v) != 3 or min(v) < 1:
+        raise argparse.ArgumentTypeError(f"expected three positive comma-separated ints, got {text!r}")
+    return v
+
+
+def _spec(text: str) -> SourceSpec:
+    try:
+        return SourceSpec.parse(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = _Parser(
+        prog="python -m train", description="Train the single-view depth/normal/boundary prior network."
+    )
+    ap.add_argument(
+        "--data",
+        type=_spec,
+        action="append",
+        required=True,
+        help="KIND:ARG[:WEIGHT]: 7scenes:FOLDER, scannet:FOLDER or synthetic:NUM_SEQUENCES (repeatable)",
+    )
+    ap.add_argument(
+        "--workdir", type=Path, default=Path("runs/prior"), help="orbax checkpoints + metrics.jsonl"
+    )
+    ap.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --workdir")
+    ap.add_argument(
+        "--export", type=Path, default=None, help="write the single-file checkpoint here at the end"
+    )
+    ap.add_argument("--backbone", choices=BACKBONES, default="efficientnet_lite0")
+    ap.add_argument(
+        "--pretrained",
+        default="auto",
+        help="ImageNet encoder weights (.npz/.pth), 'none', or 'auto' (Lite0: the converted .npz if present)",
+    )
+    ap.add_argument("--init-from", type=Path, default=None,
+                    help="start from this single-file checkpoint's weights (fine-tuning; same architecture)")
+    ap.add_argument("--num-bins", type=int, default=64)
+    ap.add_argument("--min-depth", type=float, default=0.1)
+    ap.add_argument("--max-depth", type=float, default=12.0)
+    ap.add_argument("--width", type=int, default=256)
+    ap.add_argument("--height", type=int, default=192)
+    ap.add_argument("--bottleneck-features", type=int, default=128)
+    ap.add_argument("--decoder-features", type=_decoder, default=(64, 32, 16))
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--batch-size", type=int, default=4)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--encoder-lr-scale", type=float, default=0.3)
+    ap.add_argument("--warmup-steps", type=int, default=50)
+    ap.add_argument("--weight-decay", type=float, default=1e-4)
+    ap.add_argument("--normal-weight", type=float, default=5.0)
+    ap.add_argument("--boundary-weight", type=float, default=2.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ckpt-every", type=int, default=100)
+    ap.add_argument("--val-every", type=int, default=0, help="steps between validations (0 = once per epoch)")
+    ap.add_argument("--val-fraction", type=float, default=0.1, help="last fraction of each sequence held out")
+    ap.add_argument("--log-every", type=int, default=10)
+    ap.add_argument("--stop-at", type=int, default=None, help="stop after this step (as if interrupted)")
+    ap.add_argument("--max-frames", type=int, default=None, help="at most this many frames per sequence")
+    ap.add_argument("--synthetic-dir", type=Path, default=DEFAULT_SYNTHETIC_DIR)
+    ap.add_argument("--synthetic-frames", type=int, default=30)
+    ap.add_argument("--no-progress", action="store_true", help="plain JSON log lines instead of a tqdm bar")
+    return ap
+
+
+def _resolve_pretrained(args) -> str | None:
+    from .convert_efficientnet_lite0 import DEFAULT_NPZ
+
+    if args.pretrained == "none":
+        return None
+    if args.pretrained == "auto":
+        if args.backbone == "efficientnet_lite0" and DEFAULT_NPZ.is_file():
+            return str(DEFAULT_NPZ)
+        print(f"note: no ImageNet weights for {args.backbone} found; training from scratch", file=sys.stderr)
+        return None
+    if not Path(args.pretrained).is_file():
+        raise PretrainedError(f"pretrained weights not found: {args.pretrained}")
+    return args.pretrained
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    for name in ("steps", "batch_size", "ckpt_every", "log_every", "num_bins"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name.replace('_', '-')} must be >= 1")
+    if not 0.0 <= args.val_fraction < 1.0:
+        ap.error("--val-fraction must be in [0, 1)")
+    try:
+        config = FusionConfig(
+            num_bins=args.num_bins,
+            min_depth=args.min_depth,
+            max_depth=args.max_depth,
+            width=args.width,
+            height=args.height,
+        )
+    except ValueError as e:
+        ap.error(str(e))
+
+    # Heavy imports after argument checks so misuse fails fast.
+    from ._loop import (
+        TrainConfig,
+        Trainer,
+        TrainError,
+        constant_prior_l1_rel,
+        init_variables,
+        make_model,
+        run,
+    )
+
+    try:
+        pretrained = _resolve_pretrained(args)
+        t = time.time()
+        sources = [
+            load_source(
+                s,
+                config,
+                val_fraction=args.val_fraction,
+                synthetic_dir=args.synthetic_dir,
+                synthetic_frames=args.synthetic_frames,
+                max_frames=args.max_frames,
+            )
+            for s in args.data
+        ]
+        print(
+            "data: "
+            + ", ".join(
+                f"{s.spec.kind}:{s.spec.arg} {len(s.train)} train / {len(s.val)} val (weight {s.spec.weight})"
+                for s in sources
+            )
+            + f" [{time.time() - t:.0f} s]",
+            file=sys.stderr,
+        )
+        hist = mean_bin_histogram(sources, config)
+        tc = TrainConfig(
+            steps=args.steps,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            encoder_lr_scale=args.encoder_lr_scale,
+            warmup_steps=args.warmup_steps,
+            weight_decay=args.weight_decay,
+            normal_weight=args.normal_weight,
+            boundary_weight=args.boundary_weight,
+            seed=args.seed,
+            ckpt_every=args.ckpt_every,
+            val_every=args.val_every,
+            log_every=args.log_every,
+            stop_at=args.stop_at,
+        )
+        model = make_model(args.backbone, config.num_bins, args.bottleneck_features, args.decoder_features)
+        variables = init_variables(model, config, args.seed, pretrained)
+        if args.init_from is not None:
+            expected = {"backbone": args.backbone, "num_bins": config.num_bins,
+                        "bottleneck_features": args.bottleneck_features,
+                        "decoder_features": list(args.decoder_features)}
+            variables = load_checkpoint(args.init_from, expected=expected).variables
+        trainer = Trainer(model, config, tc, variables)
+        metadata = {
+            "backbone": args.backbone,
+            "num_bins": config.num_bins,
+            "bottleneck_features": args.bottleneck_features,
+            "decoder_features": list(args.decoder_features),
+            "min_depth": config.min_depth,
+            "max_depth": config.max_depth,
+            "width": config.width,
+            "height": config.height,
+            "pretrained": Path(pretrained).name if pretrained else None,
+            "init_from": str(args.init_from) if args.init_from else None,
+            "training_data": [
+                {
+                    "kind": s.spec.kind,
+                    "source": s.spec.arg,
+                    "weight": s.spec.weight,
+                    "train_frames": len(s.train),
+                    "val_frames": len(s.val),
+                }
+                for s in sources
+            ],
+            "train_config": {k: v for k, v in vars(tc).items()},
+            "mean_bin_histogram": [float(x) for x in hist],
+            "constant_prior_val_l1_rel": constant_prior_l1_rel(sources, hist, config),
+        }
+        summary = run(
+            trainer,
+            sources,
+            args.workdir,
+            resume=args.resume,
+            metadata=metadata,
+            export_path=args.export,
+            progress=not args.no_progress,
+        )
+    except (DataError, PretrainedError, CheckpointError, TrainError) as e:
+        print(
+            f"python -m train: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}",
+            file=sys.stderr,
+        )
+        return 2
+    print(json.dumps(summary))
+    return 0

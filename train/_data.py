@@ -1,0 +1,279 @@
+"""Training data: sources (7-Scenes, ScanNet, synthetic), targets, augmentation and a prefetching loader.
+
+Every batch is a pure function of (seed, step): the step's RNG picks the source of each example by its
+weight, a frame uniformly within it, a horizontal flip and a colour jitter. So ``--resume`` continues
+with exactly the batches an uninterrupted run would have seen.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from fusion_jax import FusionConfig, depth_to_bin
+from fusion_jax.data import (
+    DEFAULT_EVAL_SEED,
+    DataError,
+    Sequence,
+    boundaries_from_depth,
+    load_scannet,
+    load_sevenscenes,
+    load_tum,
+    normals_from_depth,
+    write_synthetic_sequence,
+)
+
+KINDS = ("7scenes", "scannet", "synthetic")
+DEFAULT_SYNTHETIC_DIR = Path.home() / ".cache" / "fusion_jax" / "synthetic"
+
+
+@dataclasses.dataclass(frozen=True)
+class SourceSpec:
+    """One ``--data KIND:ARG[:WEIGHT]`` entry. ARG is a folder (7scenes, scannet) or a count (synthetic)."""
+
+    kind: str
+    arg: str
+    weight: float = 1.0
+
+    @staticmethod
+    def parse(text: str) -> SourceSpec:
+        kind, sep, rest = text.partition(":")
+        if kind not in KINDS or not sep or not rest:
+            raise ValueError(f"--data {text!r}: expected KIND:ARG[:WEIGHT] with KIND in {', '.join(KINDS)}")
+        arg, weight = rest, 1.0
+        head, sep2, tail = rest.rpartition(":")
+        if sep2:
+            try:
+                weight = float(tail)
+                arg = head
+            except ValueError:
+                pass
+        if not weight > 0:
+            raise ValueError(f"--data {text!r}: weight must be > 0")
+        if kind == "synthetic" and not (arg.isdigit() and int(arg) > 0):
+            raise ValueError(f"--data {text!r}: synthetic takes a number of sequences, e.g. synthetic:8:0.5")
+        return SourceSpec(kind, arg, weight)
+
+
+@dataclasses.dataclass
+class FrameSet:
+    """Stacked training arrays of many frames (images uint8 to save memory)."""
+
+    images: np.ndarray  # (N, H, W, 3) uint8
+    depths: np.ndarray  # (N, H, W) float32, 0 = missing
+    normals: np.ndarray  # (N, H, W, 3) float16, 0 = missing
+    boundaries: np.ndarray  # (N, H, W) float16 in [0, 1]
+    names: list[str]
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    @staticmethod
+    def from_sequences(seqs: list[Sequence], config: FusionConfig) -> FrameSet:
+        imgs, deps, nors, bnds, names = [], [], [], [], []
+        for seq in seqs:
+            for f in seq.frames:
+                if f.image.shape[:2] != config.shape:
+                    raise DataError(
+                        f"{seq.name}/{f.name}: image is {f.image.shape[:2]}, config wants {config.shape}"
+                    )
+                depth = np.asarray(f.depth, np.float32)
+                if f.normals is not None:
+                    n = np.asarray(f.normals, np.float32)
+                else:
+                    n, ok = normals_from_depth(depth, f.intrinsics)
+                    n = np.where(ok[..., None], n, 0.0)
+                b = f.boundaries if f.boundaries is not None else boundaries_from_depth(depth)
+                imgs.append(np.clip(np.round(np.asarray(f.image) * 255.0), 0, 255).astype(np.uint8))
+                deps.append(depth)
+                nors.append(n.astype(np.float16))
+                bnds.append(np.asarray(b, np.float16))
+                names.append(f"{seq.name}/{f.name}")
+        if not names:
+            return FrameSet(*(np.zeros((0,)) for _ in range(4)), names=[])
+        return FrameSet(np.stack(imgs), np.stack(deps), np.stack(nors), np.stack(bnds), names)
+
+
+@dataclasses.dataclass
+class Source:
+    spec: SourceSpec
+    train: FrameSet
+    val: FrameSet
+
+
+def _split(seq: Sequence, val_fraction: float) -> tuple[Sequence, Sequence]:
+    """Hold out the last ``val_fraction`` of a sequence (at least one frame when it has >= 2)."""
+    n = len(seq.frames)
+    nv = int(round(n * val_fraction))
+    nv = max(nv, 1) if n >= 2 and val_fraction > 0 else nv
+    return (Sequence(seq.name, seq.frames[: n - nv]), Sequence(seq.name, seq.frames[n - nv :]))
+
+
+def synthetic_seeds(count: int) -> list[int]:
+    """Seeds 1, 2, ... skipping DEFAULT_EVAL_SEED (the evaluation scene is never trained on)."""
+    seeds, s = [], 1
+    while len(seeds) < count:
+        if s != DEFAULT_EVAL_SEED:
+            seeds.append(s)
+        s += 1
+    return seeds
+
+
+def load_source(
+    spec: SourceSpec,
+    config: FusionConfig,
+    *,
+    val_fraction: float = 0.1,
+    synthetic_dir: Path = DEFAULT_SYNTHETIC_DIR,
+    synthetic_frames: int = 30,
+    max_frames: int | None = None,
+) -> Source:
+    """Read one source into train/val FrameSets; DataError (one line naming the folder) if unusable."""
+    seqs: list[Sequence] = []
+    if spec.kind == "synthetic":
+        for seed in synthetic_seeds(int(spec.arg)):
+            assert seed != DEFAULT_EVAL_SEED
+            folder = write_synthetic_sequence(
+                Path(synthetic_dir) / f"seed{seed:04d}_{config.width}x{config.height}_{synthetic_frames}",
+                seed=seed,
+                num_frames=synthetic_frames,
+                width=config.width,
+                height=config.height,
+            )
+            seqs.append(load_tum(folder, config=config, max_frames=max_frames))
+    else:
+        path = Path(spec.arg)
+        if "tum" in path.parts or path.name.startswith("rgbd_dataset_"):
+            raise DataError(f"{path}: TUM sequences are for evaluation only, never for training")
+        reader = load_sevenscenes if spec.kind == "7scenes" else load_scannet
+        seqs.append(reader(path, config=config, max_frames=max_frames))
+    splits = [_split(s, val_fraction) for s in seqs]
+    train = FrameSet.from_sequences([a for a, _ in splits], config)
+    val = FrameSet.from_sequences([b for _, b in splits], config)
+    if len(train) == 0:
+        raise DataError(f"{spec.arg}: no usable training frames ({spec.kind})")
+    return Source(spec, train, val)
+
+
+def mean_bin_histogram(sources: list[Source], config: FusionConfig) -> np.ndarray:
+    """Mean over training frames (weighted like the sampler) of each frame's valid-depth bin histogram."""
+    total = np.zeros(config.num_bins, np.float64)
+    wsum = sum(s.spec.weight for s in sources)
+    for s in sources:
+        h = np.zeros(config.num_bins, np.float64)
+        for d in s.train.depths:
+            valid = d > 0
+            if valid.any():
+                bins = np.asarray(depth_to_bin(d, config))[valid]  # whole map: one shape, one compile
+                h += np.bincount(bins, minlength=config.num_bins) / valid.sum()
+        total += (s.spec.weight / wsum) * h / max(len(s.train), 1)
+    return (total / max(total.sum(), 1e-12)).astype(np.float32)
+
+
+def _jitter(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Brightness, contrast, saturation and per-channel gain jitter; stays in [0, 1]."""
+    b, c, s = rng.uniform(0.8, 1.2, 3)
+    gain = rng.uniform(0.95, 1.05, 3).astype(np.float32)
+    grey = img.mean(axis=-1, keepdims=True)
+    img = grey + s * (img - grey)
+    img = (img - img.mean()) * c + img.mean()
+    return np.clip(img * b * gain, 0.0, 1.0)
+
+
+def augment(image, depth, normals, boundaries, rng: np.random.Generator, *, flip: bool, jitter: bool):
+    """Horizontal flip (normals' x negated: the mirrored camera sees the mirrored surface) + colour jitter."""
+    if flip:
+        image, depth, boundaries = image[:, ::-1], depth[:, ::-1], boundaries[:, ::-1]
+        normals = normals[:, ::-1] * np.array([-1.0, 1.0, 1.0], normals.dtype)
+    if jitter:
+        image = _jitter(image, rng)
+    return image, depth, normals, boundaries
+
+
+def _example(fs: FrameSet, i: int):
+    return (
+        fs.images[i].astype(np.float32) / 255.0,
+        fs.depths[i],
+        fs.normals[i].astype(np.float32),
+        fs.boundaries[i].astype(np.float32),
+    )
+
+
+def _stack(examples) -> dict[str, np.ndarray]:
+    im, de, no, bo = zip(*examples, strict=True)
+    return {
+        "image": np.ascontiguousarray(np.stack(im), np.float32),
+        "depth": np.ascontiguousarray(np.stack(de), np.float32),
+        "normals": np.ascontiguousarray(np.stack(no), np.float32),
+        "boundaries": np.ascontiguousarray(np.stack(bo), np.float32),
+    }
+
+
+class BatchSampler:
+    """Deterministic training batches: ``batch(step)`` depends only on (seed, step)."""
+
+    def __init__(self, sources: list[Source], batch_size: int, seed: int, *, augment: bool = True):
+        self.sources = sources
+        self.batch_size = batch_size
+        self.seed = seed
+        self.augment = augment
+        w = np.array([s.spec.weight for s in sources], np.float64)
+        self.p = w / w.sum()
+
+    @property
+    def num_train_frames(self) -> int:
+        return sum(len(s.train) for s in self.sources)
+
+    def batch(self, step: int) -> dict[str, np.ndarray]:
+        rng = np.random.default_rng([self.seed, step])
+        examples = []
+        for _ in range(self.batch_size):
+            src = self.sources[int(rng.choice(len(self.sources), p=self.p))]
+            i = int(rng.integers(len(src.train)))
+            flip = bool(rng.random() < 0.5) and self.augment
+            examples.append(augment(*_example(src.train, i), rng, flip=flip, jitter=self.augment))
+        return _stack(examples)
+
+
+def validation_batches(sources: list[Source], batch_size: int):
+    """Held-out frames in fixed order, in batches padded to batch_size; yields (batch, n_real)."""
+    items = [(s, i) for s in sources for i in range(len(s.val))]
+    for k in range(0, len(items), batch_size):
+        chunk = items[k : k + batch_size]
+        n = len(chunk)
+        chunk = chunk + [chunk[-1]] * (batch_size - n)
+        yield _stack([_example(s.val, i) for s, i in chunk]), n
+
+
+class Prefetcher:
+    """Builds the batches of steps start, start+1, ... on worker threads, ``depth`` steps ahead."""
+
+    def __init__(self, sampler: BatchSampler, start: int, stop: int, depth: int = 4, workers: int = 2):
+        self.sampler, self.next_step, self.stop = sampler, start, stop
+        self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="batch")
+        self.queue: collections.deque = collections.deque()
+        for _ in range(depth):
+            self._submit()
+
+    def _submit(self):
+        if self.next_step < self.stop:
+            self.queue.append((self.next_step, self.pool.submit(self.sampler.batch, self.next_step)))
+            self.next_step += 1
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> tuple[int, dict[str, np.ndarray]]:
+        if not self.queue:
+            self.close()
+            raise StopIteration
+        step, fut = self.queue.popleft()
+        self._submit()
+        return step, fut.result()
+
+    def close(self):
+        self.pool.shutdown(wait=False, cancel_futures=True)
