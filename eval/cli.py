@@ -56,6 +56,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="normal-term weight (default: the network's calibrated value, else the paper's 1e7)",
     )
+    p.add_argument(
+        "--drop-unmatched",
+        action="store_true",
+        help="skip RGB frames with no depth frame within 0.02 s (default: an error naming the frame)",
+    )
     p.add_argument("--no-download", action="store_true", help="never download a missing TUM sequence")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -89,7 +94,7 @@ def load_sequence(args, config: fj.FusionConfig):
     else:
         folder = resolve_tum_sequence(args.seq, args.tum_root, download=not args.no_download)
         name = args.seq
-    sequence = load_tum(folder, config=config, max_frames=args.frames)
+    sequence = load_tum(folder, config=config, max_frames=args.frames, drop_unmatched=args.drop_unmatched)
     if len(sequence.frames) < 2:
         raise DataError(f"{folder}: need at least 2 usable frames, got {len(sequence.frames)}")
     return name, sequence

@@ -289,7 +289,9 @@ def test_load_tum_small_folder(tmp_path):
     depth = [1.004, 1.030, 1.070, 1.131]  # rgb 1.100 has nothing within 20 ms
     gt = [0.99, 1.05, 1.10]  # rgb 1.133 lies after the gt span
     root = write_tum(tmp_path / "seq", rgb, depth, gt)
-    seq = load_tum(root, config=SMALL)
+    with pytest.raises(DataError, match=r"1\.100000\.png: no depth frame within 0\.02 s \(nearest 0\.030 s"):
+        load_tum(root, config=SMALL)
+    seq = load_tum(root, config=SMALL, drop_unmatched=True)
     assert seq.dropped == {"no_depth": 1, "no_pose": 1}
     assert [f.timestamp for f in seq.frames] == pytest.approx([1.000, 1.033, 1.066])
     f = seq.frames[1]
@@ -304,7 +306,7 @@ def test_load_tum_small_folder(tmp_path):
     assert float(f.intrinsics.fx) == pytest.approx(60 * 0.4)
     assert float(f.intrinsics.cx) == pytest.approx(40 * 0.4 - 0.5)
     assert f.normals is None and f.boundaries is None
-    assert len(load_tum(root, config=SMALL, max_frames=2)) == 2
+    assert len(load_tum(root, config=SMALL, max_frames=2, drop_unmatched=True)) == 2
 
 
 @pytest.mark.parametrize("bad", [0, -1, 1.5, True, "3"])

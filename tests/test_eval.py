@@ -123,3 +123,23 @@ def test_eval_cli_bad_files(tiny_sequence, tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and depth.name in err[0], err
         assert not out.exists()
+
+
+def test_eval_cli_rgb_without_depth_and_missing_ground_truth(tiny_sequence, tmp_path, capsys):
+    import shutil
+
+    seq = tmp_path / "nodepth"
+    shutil.copytree(tiny_sequence, seq)
+    lines = (seq / "depth.txt").read_text().splitlines()
+    data = [line for line in lines if not line.startswith("#")]
+    (seq / "depth.txt").write_text("\n".join([line for line in lines if line.startswith("#")] + data[:-1]) + "\n")
+    last_rgb = [line for line in (seq / "rgb.txt").read_text().splitlines() if not line.startswith("#")][-1]
+    out = tmp_path / "results"
+    assert main(["--path", str(seq), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and last_rgb.split()[1] in err[0] and "no depth frame within 0.02 s" in err[0], err
+    assert not out.exists()
+    (seq / "groundtruth.txt").unlink()
+    assert main(["--path", str(seq), "--out", str(out), "--no-progress", "--drop-unmatched"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "groundtruth.txt" in err[0], err

@@ -315,12 +315,17 @@ def resize_normals(normals: np.ndarray, index: np.ndarray, found: np.ndarray) ->
 
 
 def load_tum(
-    path: str | Path, *, config: FusionConfig = _DEFAULT_CONFIG, max_frames: int | None = None
+    path: str | Path,
+    *,
+    config: FusionConfig = _DEFAULT_CONFIG,
+    max_frames: int | None = None,
+    drop_unmatched: bool = False,
 ) -> Sequence:
     """Read a TUM RGB-D sequence folder into undistorted, resized, posed frames.
 
-    RGB frames without a depth frame within 0.02 s are dropped ("no_depth"), as are those outside the
-    ground-truth time span ("no_pose"); ``max_frames`` keeps the first N frames that survive.
+    An RGB frame without a depth frame within 0.02 s is an error naming it, unless ``drop_unmatched``
+    (then it is dropped and counted as "no_depth", as TUM's associate.py does). Frames outside the
+    ground-truth time span are dropped ("no_pose"); ``max_frames`` keeps the first N frames that survive.
     """
     max_frames = check_max_frames(max_frames)
     root = require_dir(Path(path), "TUM sequence")
@@ -335,6 +340,13 @@ def load_tum(
     if not pairs:
         raise DataError(f"no RGB frame has a depth frame within {MAX_DT} s, e.g. {root / rgb_f[0]}")
     dropped = {"no_depth": len(rgb_f) - len(pairs), "no_pose": 0}
+    if dropped["no_depth"] and not drop_unmatched:
+        first = sorted(set(range(len(rgb_f))) - {i for i, _ in pairs})[0]
+        nearest = float(np.min(np.abs(np.asarray(dep_t) - rgb_t[first]))) if len(dep_t) else float("inf")
+        raise DataError(
+            f"{root / rgb_f[first]}: no depth frame within {MAX_DT} s (nearest {nearest:.3f} s; "
+            f"{dropped['no_depth']} such RGB frames; pass drop_unmatched / --drop-unmatched to skip them)"
+        )
     chosen = []
     for i, j in pairs:
         pose = interpolate_pose(gt_t, gt_p, rgb_t[i])
