@@ -132,7 +132,9 @@ def test_eval_cli_rgb_without_depth_and_missing_ground_truth(tiny_sequence, tmp_
     shutil.copytree(tiny_sequence, seq)
     lines = (seq / "depth.txt").read_text().splitlines()
     data = [line for line in lines if not line.startswith("#")]
-    (seq / "depth.txt").write_text("\n".join([line for line in lines if line.startswith("#")] + data[:-1]) + "\n")
+    (seq / "depth.txt").write_text(
+        "\n".join([line for line in lines if line.startswith("#")] + data[:-1]) + "\n"
+    )
     last_rgb = [line for line in (seq / "rgb.txt").read_text().splitlines() if not line.startswith("#")][-1]
     out = tmp_path / "results"
     assert main(["--path", str(seq), "--out", str(out), "--no-progress"]) == 2
