@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from fusion_jax import FusionConfig
-from fusion_jax.network import PriorNetwork, load_checkpoint
+from fusion_jax.network import PriorNetwork, load_checkpoint, save_checkpoint
 from train._cli import main
 from train._data import SourceSpec, load_source
 from train._loop import TrainConfig, Trainer, TrainError, init_variables, make_model, run
@@ -183,3 +183,38 @@ def test_cli_entry_point_exit_code(tmp_path):
         timeout=120,
     )
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "missing" in r.stderr
+
+
+def test_cli_init_from_checks_architecture(setup, capsys, tmp_path):
+    trainer, _ = setup
+    init = trainer.initial_state
+    path = save_checkpoint(
+        tmp_path / "tiny.msgpack", {"params": init["params"], "batch_stats": init["batch_stats"]}, META
+    )
+    common = [
+        "--data",
+        "synthetic:1",
+        "--width",
+        "32",
+        "--height",
+        "24",
+        "--num-bins",
+        "16",
+        "--synthetic-dir",
+        str(tmp_path / "s"),
+        "--synthetic-frames",
+        "2",
+        "--workdir",
+        str(tmp_path / "w"),
+    ]
+    _one_line_error(capsys, [*common, "--init-from", str(tmp_path / "none.msgpack")], "checkpoint not found")
+    _one_line_error(
+        capsys,
+        [*common, "--init-from", str(path), "--pretrained", "none"],
+        "backbone tiny in file, efficientnet_lite0 expected",
+    )
+    _one_line_error(
+        capsys,
+        [*common, "--init-from", str(path), "--backbone", "tiny", "--bottleneck-features", "8"],
+        "decoder_features (8, 8, 8) in file, (64, 32, 16) expected",
+    )

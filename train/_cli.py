@@ -73,8 +73,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="auto",
         help="ImageNet encoder weights (.npz/.pth), 'none', or 'auto' (Lite0: the converted .npz if present)",
     )
-    ap.add_argument("--init-from", type=Path, default=None,
-                    help="start from this single-file checkpoint's weights (fine-tuning; same architecture)")
+    ap.add_argument(
+        "--init-from",
+        type=Path,
+        default=None,
+        help="start from this single-file checkpoint's weights (fine-tuning; same architecture)",
+    )
     ap.add_argument("--num-bins", type=int, default=64)
     ap.add_argument("--min-depth", type=float, default=0.1)
     ap.add_argument("--max-depth", type=float, default=12.0)
@@ -188,11 +192,15 @@ def main(argv: list[str] | None = None) -> int:
             stop_at=args.stop_at,
         )
         model = make_model(args.backbone, config.num_bins, args.bottleneck_features, args.decoder_features)
-        variables = init_variables(model, config, args.seed, pretrained)
-        if args.init_from is not None:
-            expected = {"backbone": args.backbone, "num_bins": config.num_bins,
-                        "bottleneck_features": args.bottleneck_features,
-                        "decoder_features": list(args.decoder_features)}
+        if args.init_from is None:
+            variables = init_variables(model, config, args.seed, pretrained)
+        else:
+            expected = {
+                "backbone": args.backbone,
+                "num_bins": config.num_bins,
+                "bottleneck_features": args.bottleneck_features,
+                "decoder_features": list(args.decoder_features),
+            }
             variables = load_checkpoint(args.init_from, expected=expected).variables
         trainer = Trainer(model, config, tc, variables)
         metadata = {

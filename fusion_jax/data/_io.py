@@ -102,6 +102,37 @@ def pose_is_valid(m: np.ndarray) -> bool:
     return bool(np.all(np.isfinite(m)) and np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6))
 
 
+def select_posed_frames(colours, paths_for, max_frames: int | None, root: Path):
+    """The colour frames that have a depth file and a valid pose file, and what was dropped (and why).
+
+    ``colours`` is a list of (index, colour path); ``paths_for(index, colour_path)`` gives the frame's
+    (depth path, pose path). Returns ([(index, colour path, depth path, pose)], dropped counts); a
+    folder where no frame has depth, or none a valid pose, is a DataError.
+    """
+    dropped = {"no_depth": 0, "no_pose": 0, "invalid_pose": 0}
+    chosen = []
+    for idx, cpath in colours:
+        dpath, ppath = paths_for(idx, cpath)
+        if not dpath.is_file():
+            dropped["no_depth"] += 1
+            continue
+        if not ppath.is_file():
+            dropped["no_pose"] += 1
+            continue
+        pose = read_pose_matrix(ppath)
+        if not pose_is_valid(pose):
+            dropped["invalid_pose"] += 1
+            continue
+        chosen.append((idx, cpath, dpath, pose))
+        if max_frames is not None and len(chosen) == max_frames:
+            break
+    if dropped["no_depth"] == len(colours):
+        raise DataError(f"no colour frame has a depth PNG, e.g. {colours[0][1]}")
+    if not chosen:
+        raise DataError(f"no frame of {root} has a valid pose file")
+    return chosen, dropped
+
+
 def resize_color(image: np.ndarray, width: int, height: int) -> np.ndarray:
     if image.shape[:2] == (height, width):
         return image

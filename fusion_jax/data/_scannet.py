@@ -23,14 +23,13 @@ from ._frame import DataError, Frame, Sequence
 from ._io import (
     check_max_frames,
     check_stride,
-    pose_is_valid,
     read_color,
     read_depth_png,
-    read_pose_matrix,
     require_dir,
     require_file,
     resize_color,
     resize_depth,
+    select_posed_frames,
 )
 from ._sevenscenes import read_intrinsics_file
 
@@ -85,27 +84,12 @@ def load_scannet(
         raise DataError(f"no N.jpg colour images in {cdir}")
     colours = colours[::stride]
 
-    dropped = {"no_depth": 0, "no_pose": 0, "invalid_pose": 0}
-    chosen = []
-    for idx, cpath in colours:
-        dpath, ppath = root / "depth" / f"{idx}.png", root / "pose" / f"{idx}.txt"
-        if not dpath.is_file():
-            dropped["no_depth"] += 1
-            continue
-        if not ppath.is_file():
-            dropped["no_pose"] += 1
-            continue
-        pose = read_pose_matrix(ppath)
-        if not pose_is_valid(pose):
-            dropped["invalid_pose"] += 1
-            continue
-        chosen.append((idx, cpath, dpath, pose))
-        if max_frames is not None and len(chosen) == max_frames:
-            break
-    if dropped["no_depth"] == len(colours):
-        raise DataError(f"no colour frame has a depth PNG, e.g. {colours[0][1]}")
-    if not chosen:
-        raise DataError(f"no frame of {root} has a valid pose")
+    chosen, dropped = select_posed_frames(
+        colours,
+        lambda idx, _: (root / "depth" / f"{idx}.png", root / "pose" / f"{idx}.txt"),
+        max_frames,
+        root,
+    )
 
     w, h = config.width, config.height
     frames = []

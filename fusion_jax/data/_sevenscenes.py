@@ -16,14 +16,13 @@ from ._frame import DataError, Frame, Sequence
 from ._io import (
     check_max_frames,
     check_stride,
-    pose_is_valid,
     read_color,
     read_depth_png,
     read_numbers,
-    read_pose_matrix,
     require_dir,
     resize_color,
     resize_depth,
+    select_posed_frames,
 )
 
 SEVENSCENES_INTRINSICS = (585.0, 585.0, 320.0, 240.0)
@@ -68,32 +67,16 @@ def load_sevenscenes(
     kfile = root / "camera-intrinsics.txt"
     k = read_intrinsics_file(kfile) if kfile.is_file() else Intrinsics(*SEVENSCENES_INTRINSICS)
 
-    dropped = {"no_depth": 0, "no_pose": 0, "invalid_pose": 0}
-    chosen = []
-    for idx, cpath in colours:
+    def paths_for(idx, cpath):
         stem = cpath.name.split(".")[0]
-        dpath, ppath = root / f"{stem}.depth.png", root / f"{stem}.pose.txt"
-        if not dpath.is_file():
-            dropped["no_depth"] += 1
-            continue
-        if not ppath.is_file():
-            dropped["no_pose"] += 1
-            continue
-        pose = read_pose_matrix(ppath)
-        if not pose_is_valid(pose):
-            dropped["invalid_pose"] += 1
-            continue
-        chosen.append((idx, stem, cpath, dpath, pose))
-        if max_frames is not None and len(chosen) == max_frames:
-            break
-    if dropped["no_depth"] == len(colours):
-        raise DataError(f"no colour frame has a depth PNG, e.g. {colours[0][1]}")
-    if not chosen:
-        raise DataError(f"no frame of {root} has a valid pose file")
+        return root / f"{stem}.depth.png", root / f"{stem}.pose.txt"
+
+    chosen, dropped = select_posed_frames(colours, paths_for, max_frames, root)
 
     w, h = config.width, config.height
     frames = []
-    for idx, stem, cpath, dpath, pose in chosen:
+    for idx, cpath, dpath, pose in chosen:
+        stem = cpath.name.split(".")[0]
         image = read_color(cpath)
         depth = read_depth_png(dpath, 1000.0, invalid=(0, 65535))
         if image.shape[:2] != depth.shape:
