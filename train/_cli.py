@@ -153,7 +153,16 @@ def main(argv: list[str] | None = None) -> int:
     )
 
     try:
-        pretrained = _resolve_pretrained(args)
+        if args.init_from is not None:  # fail fast, before reading data
+            expected = {
+                "backbone": args.backbone,
+                "num_bins": config.num_bins,
+                "bottleneck_features": args.bottleneck_features,
+                "decoder_features": list(args.decoder_features),
+            }
+            variables = load_checkpoint(args.init_from, expected=expected).variables
+        # Weights come from --init-from when given; otherwise ImageNet (or nothing) for the encoder.
+        pretrained = None if args.init_from is not None else _resolve_pretrained(args)
         t = time.time()
         sources = [
             load_source(
@@ -194,14 +203,6 @@ def main(argv: list[str] | None = None) -> int:
         model = make_model(args.backbone, config.num_bins, args.bottleneck_features, args.decoder_features)
         if args.init_from is None:
             variables = init_variables(model, config, args.seed, pretrained)
-        else:
-            expected = {
-                "backbone": args.backbone,
-                "num_bins": config.num_bins,
-                "bottleneck_features": args.bottleneck_features,
-                "decoder_features": list(args.decoder_features),
-            }
-            variables = load_checkpoint(args.init_from, expected=expected).variables
         trainer = Trainer(model, config, tc, variables)
         metadata = {
             "backbone": args.backbone,
