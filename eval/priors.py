@@ -50,8 +50,7 @@ class NetworkPriorSource(PriorSource):
         return self.network.predict(image)
 
     def constant(self, prior: fj.Prior) -> fj.Prior:
-        k = self.config.num_bins
-        p = jnp.broadcast_to(self.histogram / jnp.sum(self.histogram), prior.probabilities.shape[:2] + (k,))
+        p = fj.constant_prior(self.histogram, self.config).probabilities
         return fj.Prior(p, prior.normals, prior.boundaries)
 
 
