@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import time
 
-import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
@@ -92,9 +91,8 @@ class _Keyframe:
         self.index, self.frame, self.config = index, frame, config
         k = frame.intrinsics
         prior = prior_source(frame.image)
-        photometric_prior = fj.Prior(
-            jnp.full_like(prior.probabilities, 1.0 / config.num_bins), prior.normals, prior.boundaries
-        )
+        # Photometric-only: the uniform distribution, with the network's normals for the regulariser.
+        photometric_prior = fj.Prior(fj.uniform_prior(config).probabilities, prior.normals, prior.boundaries)
         constant = prior_source.constant(prior)
         image, pose = frame.image, frame.world_from_camera
         self.states = {
