@@ -5,7 +5,9 @@ Medians of several runs after a warm-up (compilation excluded). Writes results/b
 1. photometric update for one frame: cost volume + per-ray probability + fusion (fusion_jax)
 2. the baseline a user would write instead: an OpenCV plane sweep, cv2.remap per depth plane +
    cv2.boxFilter for the 3x3 SSD, on the same images and poses (cost volume only)
-3. depth extraction with optimistix L-BFGS (to its tolerance or step budget), and its cost
+3. depth extraction with the chosen solver (``StencilNewton``, an optimistix quasi-Newton solver with
+   multigrid-preconditioned CG) to its tolerance, its cost, and how far it is from a 100x tighter solve;
+   optimistix L-BFGS on the same volume for comparison
 4. the paper's 100-step gradient descent on the same volume, and its cost
 5. the prior network's forward pass (shipped compact network; ResNet-50 with random weights)
 """
@@ -13,6 +15,7 @@ Medians of several runs after a warm-up (compilation excluded). Writes results/b
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -131,28 +134,31 @@ def main(argv=None) -> int:
 
     for f in frames[1:]:
         state = fj.add_frame(state, f.image, f.world_from_camera, k, config)
-    lbfgs = fj.extract(state, k, config, "normals", "argmax", "lbfgs")
-    gd = fj.extract(state, k, config, "normals", "argmax", "gd")
-    none = fj.extract(state, k, config, "normals", "argmax", "none")
-    r["extraction_ms"] = median_ms(
-        lambda: fj.extract(state, k, config, "normals", "argmax", "lbfgs").depth, args.repeats
+
+    def extract(solver, cfg=config):
+        return fj.extract(state, k, cfg, "normals", "argmax", solver)
+
+    # The chosen solver (structured Newton, multigrid CG) to its tolerance; L-BFGS and the paper's GD.
+    for key, solver in (("extraction", "newton"), ("lbfgs", "lbfgs"), ("gd100", "gd")):
+        result = extract(solver)
+        r[f"{key}_ms"] = median_ms(lambda solver=solver: extract(solver).depth, args.repeats)
+        r[f"{key}_cost"] = float(result.cost)
+        r[f"{key}_steps"] = int(result.steps)
+    r["argmax_cost"] = float(extract("none").cost)
+    # How converged: the same solve with a 100x tighter tolerance (L1-rel between the two depth maps).
+    tight = extract(
+        "newton", dataclasses.replace(config, solver_rtol=1e-6, solver_atol=1e-6, solver_max_steps=200)
     )
-    r["extraction_cost"] = float(lbfgs.cost)
-    r["extraction_steps"] = int(lbfgs.steps)
-    r["gd100_ms"] = median_ms(
-        lambda: fj.extract(state, k, config, "normals", "argmax", "gd").depth, args.repeats
-    )
-    r["gd100_cost"] = float(gd.cost)
-    r["argmax_cost"] = float(none.cost)
-    # Cost of L-BFGS when stopped at the budget that fits the 150 ms target, for the record.
-    for steps in (5, 10):
-        cfg = fj.FusionConfig(solver_max_steps=steps, solver_polish_steps=0)
-        r[f"extraction_{steps}steps_ms"] = median_ms(
-            lambda cfg=cfg: fj.extract(state, k, cfg, "normals", "argmax", "lbfgs").depth, args.repeats
-        )
-        r[f"extraction_{steps}steps_cost"] = float(
-            fj.extract(state, k, cfg, "normals", "argmax", "lbfgs").cost
-        )
+    base = extract("newton")
+    r["extraction_l1_rel_to_tight_solve"] = float(jnp.mean(jnp.abs(base.depth - tight.depth) / tight.depth))
+    r["extraction_tight_cost"] = float(tight.cost)
+    if network is not None and "lambda_normal" in network.metadata:
+        # The weight ``make eval`` uses with the shipped network (calibrated, stored in the checkpoint).
+        lam = float(network.metadata["lambda_normal"])
+        cal = dataclasses.replace(config, lambda_normal=lam)
+        r["extraction_calibrated_lambda"] = lam
+        r["extraction_calibrated_ms"] = median_ms(lambda: extract("newton", cal).depth, args.repeats)
+        r["extraction_calibrated_steps"] = int(extract("newton", cal).steps)
 
     if not args.no_network:
         from fusion_jax.network import DepthPriorNet

@@ -31,16 +31,16 @@ from .priors import PriorSource
 # (table, row) -> (volume, regulariser, init, solver). The paper initialises the photometric-only
 # optimisation at the expected depth (its argmax is too noisy on textureless surfaces).
 VARIANTS: dict[tuple[str, str], tuple[str, str, str, str]] = {
-    ("fusion", "network"): ("network", "normals", "argmax", "lbfgs"),
-    ("fusion", "constant"): ("constant", "normals", "argmax", "lbfgs"),
-    ("fusion", "photometric"): ("photometric", "normals", "expected", "lbfgs"),
-    ("fusion", "fused"): ("fused", "normals", "argmax", "lbfgs"),
+    ("fusion", "network"): ("network", "normals", "argmax", "newton"),
+    ("fusion", "constant"): ("constant", "normals", "argmax", "newton"),
+    ("fusion", "photometric"): ("photometric", "normals", "expected", "newton"),
+    ("fusion", "fused"): ("fused", "normals", "argmax", "newton"),
     ("regularisation", "none"): ("fused", "none", "argmax", "none"),
-    ("regularisation", "smoothing"): ("fused", "none", "argmax", "lbfgs"),
-    ("regularisation", "tv"): ("fused", "tv", "argmax", "lbfgs"),
-    ("regularisation", "normals"): ("fused", "normals", "argmax", "lbfgs"),
-    ("warping", "off"): ("fused_nowarp", "normals", "argmax", "lbfgs"),
-    ("warping", "on"): ("fused", "normals", "argmax", "lbfgs"),
+    ("regularisation", "smoothing"): ("fused", "none", "argmax", "newton"),
+    ("regularisation", "tv"): ("fused", "tv", "argmax", "newton"),
+    ("regularisation", "normals"): ("fused", "normals", "argmax", "newton"),
+    ("warping", "off"): ("fused_nowarp", "normals", "argmax", "newton"),
+    ("warping", "on"): ("fused", "normals", "argmax", "newton"),
 }
 PHOTOMETRIC_VOLUMES = ("photometric", "fused", "fused_nowarp")
 

@@ -17,7 +17,7 @@ from ._extraction import (
 )
 from ._fusion import fuse, fuse_log_likelihood
 from ._image import bilinear_sample, box_sum_3x3, normalise_image
-from ._kde import kde_log_pdf, kde_pdf
+from ._kde import kde_log_pdf, kde_neg_log_pdf_curvature, kde_pdf
 from ._mapper import (
     KeyframeState,
     add_frame,
@@ -27,6 +27,7 @@ from ._mapper import (
     inlier_fraction,
     needs_new_keyframe,
 )
+from ._newton import AbstractCoupling, StencilNewton
 from ._occupancy import (
     distribution_to_occupancy,
     occupancy_to_distribution,
@@ -42,14 +43,19 @@ from ._photometric import (
     warp_coordinates,
 )
 from ._prior import Prior, constant_prior, uniform_prior
-from ._regularisers import normal_cost, normal_residuals, tv_cost
+from ._regularisers import normal_cost, normal_cost_hessian, normal_residuals, tv_cost, tv_cost_majoriser
+from ._stencil import Multigrid, Stencil, solve_stencil
 
 __all__ = [
+    "AbstractCoupling",
     "Extraction",
     "FusionConfig",
     "Intrinsics",
     "KeyframeState",
+    "Multigrid",
     "Prior",
+    "Stencil",
+    "StencilNewton",
     "add_frame",
     "argmax_depth",
     "as_pose",
@@ -71,9 +77,11 @@ __all__ = [
     "initial_depth",
     "inlier_fraction",
     "kde_log_pdf",
+    "kde_neg_log_pdf_curvature",
     "kde_pdf",
     "needs_new_keyframe",
     "normal_cost",
+    "normal_cost_hessian",
     "normal_residuals",
     "normalise_image",
     "normalised_cost_volume",
@@ -84,7 +92,9 @@ __all__ = [
     "photometric_logits",
     "pose_from_matrix",
     "relative_pose",
+    "solve_stencil",
     "tv_cost",
+    "tv_cost_majoriser",
     "uniform_prior",
     "warp_coordinates",
     "warp_distribution",

@@ -35,11 +35,12 @@ class FusionConfig:
     gd_steps: int = 100
     gd_step_size: float = 0.2
     gd_step_size_tv: float = 0.05
-    # optimistix solver tolerances and step budget.
+    # optimistix solver tolerances and step budget; conjugate-gradient steps per Newton step.
     solver_rtol: float = 1e-4
     solver_atol: float = 1e-4
     solver_max_steps: int = 100
-    # Steps of the final solve in depth itself (well posed for implicit gradients); see _extraction.py.
+    solver_cg_steps: int = 10
+    # L-BFGS only: steps of its final solve in depth itself (well posed for implicit gradients).
     solver_polish_steps: int = 10
     # Keyframe warping: occupancy of space no old voxel covers.
     unknown_occupancy: float = 0.01

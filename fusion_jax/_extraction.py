@@ -4,20 +4,27 @@
     c_reg  = c_n (normals + occlusions, lambda = 1e7) | c_tv (lambda = 1e2) | 0 (smoothing only)
 
 Solvers:
-- ``"lbfgs"`` (default): ``optimistix.LBFGS``. BFGS would keep a dense N x N inverse Hessian, 49,152^2
-  floats = 9.7 GB at 256x192; L-BFGS keeps a few vector pairs and NonlinearCG only one, and L-BFGS
-  converges in fewer steps on this smooth, badly scaled problem. The normal term (lambda = 1e7) makes the
-  problem as ill-conditioned as a 2D Laplacian, so L-BFGS runs in preconditioned variables:
-  d = d0 + D^-1/2 sum_l upsample_l(z_l), a Jacobi scaling (D = 1 / sigma^2 + lambda diag(H_reg), H_reg
-  the regulariser's Hessian, constant for c_n) of a hierarchical basis over an image pyramid.
+- ``"newton"`` (default): ``StencilNewton`` (``_newton.py``), an optimistix quasi-Newton solver. BFGS
+  would keep a dense N x N inverse Hessian, 49,152^2 floats = 9.7 GB at 256x192; L-BFGS and
+  NonlinearCG are matrix free but see the Hessian only through gradients, and the normal term
+  (lambda = 1e7) makes it as ill-conditioned as a 2D Laplacian: L-BFGS is still 20x above the minimum
+  after 110 steps. The Hessian's structure is known: the KDE term is per pixel, each regulariser couples
+  only right and lower neighbours (a 5-point stencil, exact for c_n, the half-quadratic majoriser for
+  c_tv). StencilNewton takes the regulariser's stencil exactly, estimates the KDE term's curvature per
+  pixel by the secant of its gradient (clipped to [KDE_CURVATURE_FLOOR, 1] / sigma^2: the curvature
+  (1 - Var_w[z]) / sigma^2 is at most 1 / sigma^2 and negative between separated modes) and solves
+  each Newton system with multigrid-preconditioned conjugate gradients: ~10 steps to convergence.
+- ``"lbfgs"``: ``optimistix.LBFGS`` for comparison, in preconditioned variables:
+  d = d0 + D^-1/2 sum_l upsample_l(z_l), a Jacobi scaling (D = 1 / sigma^2 + lambda diag(H_reg)) of a
+  hierarchical basis over an image pyramid, then a short solve in depth itself.
 - ``"gd"``: the paper's reference, ``config.gd_steps`` steps of gradient descent with step size 0.2
   (0.05 for TV). Taken literally (raw gradient) that step diverges at once: the normal term's curvature
   is about 2 lambda = 2e7 per pixel. The paper does not say how its gradient was scaled; we apply the
   step to the same Jacobi-preconditioned gradient, d <- d - eta g / D, which is stable for eta < 1.
 - ``"none"``: the initial depth (argmax of the volume: the paper's "No Optimisation").
 
-Gradients flow through all three: ``gd`` is unrolled, ``lbfgs`` uses optimistix's implicit adjoint
-(the implicit function theorem at the optimum, solved with conjugate gradients).
+Gradients flow through all of them: ``gd`` is unrolled, ``newton`` and ``lbfgs`` use optimistix's
+implicit adjoint (the implicit function theorem at the optimum, solved with conjugate gradients).
 """
 
 from __future__ import annotations
@@ -36,14 +43,18 @@ from ._camera import Intrinsics
 from ._config import FusionConfig
 from ._fusion import safe_log
 from ._kde import kde_log_pdf_from_log
-from ._regularisers import normal_cost, normal_cost_diagonal, tv_cost, tv_cost_diagonal
+from ._newton import AbstractCoupling, StencilNewton
+from ._regularisers import normal_cost, normal_cost_hessian, tv_cost, tv_cost_majoriser
+from ._stencil import Stencil
 
 Regulariser = Literal["none", "tv", "normals"]
 Init = Literal["argmax", "expected"]
-Solver = Literal["lbfgs", "gd", "none"]
+Solver = Literal["newton", "lbfgs", "gd", "none"]
 REGULARISERS = ("none", "tv", "normals")
 INITS = ("argmax", "expected")
-SOLVERS = ("lbfgs", "gd", "none")
+SOLVERS = ("newton", "lbfgs", "gd", "none")
+# Floor of the KDE curvature in the Newton model, as a fraction of 1 / sigma^2 (its maximum).
+KDE_CURVATURE_FLOOR = 1e-2
 
 
 class Extraction(eqx.Module):
@@ -110,10 +121,35 @@ def preconditioner(
     """D = 1 / sigma^2 + lambda diag(H_reg): a positive per-pixel curvature scale of c at ``depth0``."""
     diag = jnp.full(depth0.shape, 1.0 / config.kde_sigma**2, depth0.dtype)
     if regulariser == "normals":
-        diag = diag + config.lambda_normal * normal_cost_diagonal(normals, boundaries, rays, config)
+        diag = diag + config.lambda_normal * normal_cost_hessian(normals, boundaries, rays, config).centre
     elif regulariser == "tv":
-        diag = diag + config.lambda_tv * tv_cost_diagonal(depth0)
+        diag = diag + config.lambda_tv * tv_cost_majoriser(depth0).centre
     return jax.lax.stop_gradient(diag)
+
+
+class RegulariserCoupling(AbstractCoupling):
+    """lambda c_reg as the coupled part of c for ``StencilNewton``: c_n exactly (it is quadratic), c_tv
+    through its half-quadratic majoriser."""
+
+    normal_hessian: Stencil | None
+    regulariser: Regulariser = eqx.field(static=True)
+    config: FusionConfig = eqx.field(static=True)
+
+    def gradient(self, depth: Float[Array, "H W"]) -> Float[Array, "H W"]:
+        if self.regulariser == "normals":
+            return self.config.lambda_normal * self.normal_hessian.mv(depth)  # c_n = d^T H d / 2
+        if self.regulariser == "tv":
+            return self.config.lambda_tv * jax.grad(tv_cost)(depth)
+        return jnp.zeros_like(depth)
+
+    def hessian(self, depth: Float[Array, "H W"]) -> Stencil | None:
+        if self.regulariser == "normals":
+            lam, h = self.config.lambda_normal, self.normal_hessian
+        elif self.regulariser == "tv":
+            lam, h = self.config.lambda_tv, tv_cost_majoriser(depth)
+        else:
+            return None
+        return Stencil(lam * h.centre, lam * h.right, lam * h.down)
 
 
 def extract_depth(
@@ -125,7 +161,7 @@ def extract_depth(
     *,
     regulariser: Regulariser = "normals",
     init: Init = "argmax",
-    solver: Solver = "lbfgs",
+    solver: Solver = "newton",
 ) -> Extraction:
     """Extract a depth map from a probability volume by minimising c(d) (see module docstring)."""
     _check_choice(regulariser, "regulariser", REGULARISERS)
@@ -142,6 +178,31 @@ def extract_depth(
 
     if solver == "none":
         return Extraction(d0, cost(d0), jnp.asarray(0, jnp.int32))
+
+    if solver == "newton":
+        hessian = normal_cost_hessian(normals, boundaries, rays, config) if regulariser == "normals" else None
+        coupling = RegulariserCoupling(jax.lax.stop_gradient(hessian), regulariser, config)
+        # The KDE term's curvature (1 - Var_w[z]) / sigma^2 is at most 1 / sigma^2; the floor keeps the
+        # Newton model positive definite where it is concave (between separated modes).
+        bounds = (KDE_CURVATURE_FLOOR / config.kde_sigma**2, 1.0 / config.kde_sigma**2)
+
+        def cost_d(depth, args):
+            return extraction_cost(depth, *args, config, regulariser)
+
+        sol = optx.minimise(
+            cost_d,
+            StencilNewton(config.solver_rtol, config.solver_atol, coupling, bounds, config.solver_cg_steps),
+            d0,
+            args=(log_p, normals, boundaries, rays),
+            max_steps=config.solver_max_steps,
+            throw=False,
+            adjoint=optx.ImplicitAdjoint(linear_solver=lx.CG(rtol=1e-6, atol=1e-6, max_steps=1000)),
+            tags=frozenset({lx.symmetric_tag, lx.positive_semidefinite_tag}),
+        )
+        depth = jnp.clip(sol.value, config.min_depth, config.max_depth)
+        # The solver's last accepted cost is the cost of its solution; it changes only if clipping did.
+        final = jax.lax.cond(jnp.any(depth != sol.value), lambda: cost(depth), lambda: sol.state.f_info.f)
+        return Extraction(depth, final, sol.stats["num_steps"].astype(jnp.int32))
 
     diag = preconditioner(d0, normals, boundaries, rays, config, regulariser)
 

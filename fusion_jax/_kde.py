@@ -14,6 +14,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, Float
 
 from ._bins import bin_depths
@@ -21,25 +22,52 @@ from ._config import FusionConfig
 from ._fusion import safe_log
 
 
+def _kernel_terms(log_probabilities, depth, config: FusionConfig):
+    """a_k = log p_k - z_k^2 / 2 with z_k = (d - d_k) / sigma, and the max-shifted weights exp(a_k - m)."""
+    z = (depth[..., None] - bin_depths(config)) / config.kde_sigma
+    a = log_probabilities - 0.5 * z * z
+    m = jax.lax.stop_gradient(jnp.max(a, axis=-1, keepdims=True))
+    e = jnp.exp(a - m)
+    return z, m[..., 0], e, jnp.sum(e, axis=-1)
+
+
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2,))
 def _log_kernel_sum(log_probabilities, depth, config: FusionConfig):
     """logsumexp_k(log p_k - z_k^2 / 2), z_k = (d - d_k) / sigma."""
-    z = (depth[..., None] - bin_depths(config)) / config.kde_sigma
-    return jax.nn.logsumexp(log_probabilities - 0.5 * z * z, axis=-1)
+    _, m, _, s = _kernel_terms(log_probabilities, depth, config)
+    return m + jnp.log(s)
 
 
-@_log_kernel_sum.defjvp
 def _log_kernel_sum_jvp(config, primals, tangents):
-    # One hand-written JVP instead of autodiff through logsumexp: the kernel weights w_k (a softmax) are
-    # computed once and reused for both tangents, which halves the cost of a gradient on CPU.
+    # A hand-written JVP instead of autodiff through logsumexp: one pass of exponentials gives the value
+    # and the kernel weights w_k (a softmax) for both tangents, about 1.5x faster than autodiff on CPU.
+    # Symbolic zeros skip the log p tangent when only the depth is differentiated (every solver step).
     log_probabilities, depth = primals
     t_log_p, t_depth = tangents
-    z = (depth[..., None] - bin_depths(config)) / config.kde_sigma
-    a = log_probabilities - 0.5 * z * z
-    out = jax.nn.logsumexp(a, axis=-1)
-    w = jnp.exp(a - out[..., None])
-    d_depth = -jnp.sum(w * z, axis=-1) / config.kde_sigma
-    return out, jnp.sum(w * t_log_p, axis=-1) + d_depth * t_depth
+    z, m, e, s = _kernel_terms(log_probabilities, depth, config)
+    out = m + jnp.log(s)
+    tangent = jnp.zeros_like(out)
+    if not isinstance(t_depth, SymbolicZero):
+        tangent = tangent - jnp.sum(e * z, axis=-1) / (s * config.kde_sigma) * t_depth
+    if not isinstance(t_log_p, SymbolicZero):
+        tangent = tangent + jnp.sum(e * t_log_p, axis=-1) / s
+    return out, tangent
+
+
+_log_kernel_sum.defjvp(_log_kernel_sum_jvp, symbolic_zeros=True)
+
+
+def kde_neg_log_pdf_curvature(
+    log_probabilities: Float[Array, "*pixels K"], depth: Float[Array, "*pixels"], config: FusionConfig
+) -> Float[Array, "*pixels"]:
+    """d^2/dd^2 of -log f_i at d_i: (1 - Var_w[z]) / sigma^2, w_k the kernel weights (a softmax).
+
+    Bounded above by 1 / sigma^2 (one Gaussian's curvature); negative between well separated modes.
+    """
+    z, _, e, s = _kernel_terms(log_probabilities, depth, config)
+    mean = jnp.sum(e * z, axis=-1) / s
+    var = jnp.sum(e * z * z, axis=-1) / s - mean * mean
+    return jax.lax.stop_gradient((1.0 - var) / config.kde_sigma**2)
 
 
 def kde_log_pdf_from_log(

@@ -151,7 +151,7 @@ def extract(
     config: FusionConfig,
     regulariser: Regulariser = "normals",
     init: Init = "argmax",
-    solver: Solver = "lbfgs",
+    solver: Solver = "newton",
 ) -> Extraction:
     """The keyframe's depth map (see ``extract_depth``), regularised with the prior's normals/boundaries."""
     return extract_depth(

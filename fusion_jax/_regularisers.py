@@ -13,10 +13,12 @@ ablation), made differentiable with a Charbonnier epsilon:
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._config import FusionConfig
+from ._stencil import Stencil, pad_sides
 
 # Charbonnier epsilon of the TV term (metres): smooth below 1 mm, |x| above it.
 TV_EPSILON = 1e-3
@@ -49,24 +51,29 @@ def normal_cost(
     return jnp.sum(w[:, :-1] * right**2) + jnp.sum(w[:-1, :] * down**2)
 
 
-def normal_cost_diagonal(
+def normal_cost_hessian(
     normals: Float[Array, "H W 3"],
     boundaries: Float[Array, "H W"],
     rays: Float[Array, "H W 3"],
     config: FusionConfig,
-) -> Float[Array, "H W"]:
-    """The diagonal of the (constant) Hessian of c_n: sum over the terms touching d_j of 2 a_j^2.
+) -> Stencil:
+    """The Hessian of c_n (constant: c_n is quadratic in d) as a 5-point stencil.
 
-    Residual <n_i, d_i r_i - d_j r_j> has coefficients a_i = <n_i, r_i>, a_j = -<n_i, r_j>.
+    The residual a_i d_i - b_ij d_j, a_i = <n_i, r_i>, b_ij = <n_i, r_j>, with mask m_i adds 2 m a_i^2 at
+    (i, i), 2 m b_ij^2 at (j, j) and -2 m a_i b_ij at (i, j).
     """
-    w = _weights(boundaries, config)
-    self_coeff = jnp.sum(normals * rays, axis=-1) ** 2
-    diag = jnp.zeros(rays.shape[:2], rays.dtype)
-    diag = diag.at[:, :-1].add(2 * w[:, :-1] * self_coeff[:, :-1])
-    diag = diag.at[:, 1:].add(2 * w[:, :-1] * jnp.sum(normals[:, :-1] * rays[:, 1:], axis=-1) ** 2)
-    diag = diag.at[:-1, :].add(2 * w[:-1, :] * self_coeff[:-1, :])
-    diag = diag.at[1:, :].add(2 * w[:-1, :] * jnp.sum(normals[:-1, :] * rays[1:, :], axis=-1) ** 2)
-    return diag
+    m = _weights(boundaries, config)
+    a = jnp.sum(normals * rays, axis=-1)
+    b_right = jnp.sum(normals[:, :-1] * rays[:, 1:], axis=-1)
+    b_down = jnp.sum(normals[:-1, :] * rays[1:, :], axis=-1)
+    m_right, m_down = 2 * m[:, :-1], 2 * m[:-1, :]
+    centre = (
+        pad_sides(m_right * a[:, :-1] ** 2, right=1)
+        + pad_sides(m_right * b_right**2, left=1)
+        + pad_sides(m_down * a[:-1, :] ** 2, bottom=1)
+        + pad_sides(m_down * b_down**2, top=1)
+    )
+    return Stencil(centre, -m_right * a[:, :-1] * b_right, -m_down * a[:-1, :] * b_down)
 
 
 def tv_cost(depth: Float[Array, "H W"]) -> Float[Array, ""]:
@@ -76,11 +83,18 @@ def tv_cost(depth: Float[Array, "H W"]) -> Float[Array, ""]:
     return jnp.sum(jnp.sqrt(dx**2 + TV_EPSILON**2)) + jnp.sum(jnp.sqrt(dy**2 + TV_EPSILON**2))
 
 
-def tv_cost_diagonal(depth: Float[Array, "H W"]) -> Float[Array, "H W"]:
-    """Diagonal of the IRLS (majoriser) Hessian of c_tv at ``depth``: sum of 1 / sqrt(delta^2 + eps^2)."""
-    wx = 1.0 / jnp.sqrt((depth[:, :-1] - depth[:, 1:]) ** 2 + TV_EPSILON**2)
-    wy = 1.0 / jnp.sqrt((depth[:-1, :] - depth[1:, :]) ** 2 + TV_EPSILON**2)
-    diag = jnp.zeros_like(depth)
-    diag = diag.at[:, :-1].add(wx).at[:, 1:].add(wx)
-    diag = diag.at[:-1, :].add(wy).at[1:, :].add(wy)
-    return diag
+def tv_cost_majoriser(depth: Float[Array, "H W"]) -> Stencil:
+    """Hessian of the half-quadratic (IRLS) majoriser of c_tv at ``depth``, as a 5-point stencil.
+
+    sqrt(x^2 + eps^2) <= psi_0 + (x^2 - x_0^2) / (2 psi_0), psi_0 = sqrt(x_0^2 + eps^2): each edge (i, j)
+    adds w = 1 / psi_0 at (i, i) and (j, j) and -w at (i, j). Positive semi-definite, tangent at ``depth``.
+    """
+    w_right = jax.lax.rsqrt((depth[:, :-1] - depth[:, 1:]) ** 2 + TV_EPSILON**2)
+    w_down = jax.lax.rsqrt((depth[:-1, :] - depth[1:, :]) ** 2 + TV_EPSILON**2)
+    centre = (
+        pad_sides(w_right, right=1)
+        + pad_sides(w_right, left=1)
+        + pad_sides(w_down, bottom=1)
+        + pad_sides(w_down, top=1)
+    )
+    return Stencil(centre, -w_right, -w_down)

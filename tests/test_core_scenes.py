@@ -1,5 +1,7 @@
 """Analytic scenes: planes seen from known poses, depth extraction, gradients, bad input."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import jaxlie
@@ -58,26 +60,38 @@ def l1_rel(d, truth):
     return float(jnp.mean(jnp.abs(d - truth) / truth))
 
 
-def test_extraction_with_normals_beats_argmax_and_gd(tilted):
+@pytest.mark.parametrize("solver", ["newton", "lbfgs"])
+def test_extraction_with_normals_beats_argmax_and_gd(tilted, solver):
     cfg, k, truth, state = tilted
     none = fj.extract(state, k, cfg, "normals", "argmax", "none")
     gd = fj.extract(state, k, cfg, "normals", "argmax", "gd")
-    lbfgs = fj.extract(state, k, cfg, "normals", "argmax", "lbfgs")
-    assert l1_rel(lbfgs.depth, truth) < 0.5 * l1_rel(none.depth, truth)
-    assert float(lbfgs.cost) <= float(gd.cost) <= float(none.cost)
-    assert 0 < int(lbfgs.steps) <= cfg.solver_max_steps
+    opt = fj.extract(state, k, cfg, "normals", "argmax", solver)
+    assert l1_rel(opt.depth, truth) < 0.5 * l1_rel(none.depth, truth)
+    assert float(opt.cost) <= float(gd.cost) <= float(none.cost)
+    assert 0 < int(opt.steps) <= cfg.solver_max_steps + cfg.solver_polish_steps
     for regulariser in ("none", "tv"):
         for init in ("argmax", "expected"):
-            e = fj.extract(state, k, cfg, regulariser, init, "lbfgs")
+            e = fj.extract(state, k, cfg, regulariser, init, solver)
             ref = fj.extract(state, k, cfg, regulariser, init, "gd")
             assert np.all(np.isfinite(np.asarray(e.depth)))
             assert float(e.cost) <= float(ref.cost) + 1e-3 * abs(float(ref.cost))
 
 
+def test_newton_reaches_a_lower_cost_than_lbfgs_in_fewer_steps(tilted):
+    cfg, k, truth, state = tilted
+    newton = fj.extract(state, k, cfg, "normals", "argmax", "newton")
+    lbfgs = fj.extract(state, k, cfg, "normals", "argmax", "lbfgs")
+    assert float(newton.cost) <= float(lbfgs.cost) + 1e-4 * abs(float(lbfgs.cost))
+    assert int(newton.steps) < int(lbfgs.steps)
+    # Converged: the same problem solved with a 10x tighter tolerance moves the depth by < 0.1 %.
+    tight = fj.extract(state, k, dataclasses.replace(cfg, solver_rtol=1e-5, solver_atol=1e-5), "normals")
+    assert l1_rel(newton.depth, tight.depth) < 1e-3
+
+
 def test_smoothing_only_moves_depth_off_the_bin_grid(tilted):
     cfg, k, truth, state = tilted
     none = fj.extract(state, k, cfg, "none", "argmax", "none")
-    smooth = fj.extract(state, k, cfg, "none", "argmax", "lbfgs")
+    smooth = fj.extract(state, k, cfg, "none", "argmax", "newton")
     assert float(smooth.cost) < float(none.cost)
     assert l1_rel(smooth.depth, truth) < l1_rel(none.depth, truth)
 
@@ -129,11 +143,11 @@ def test_grad_of_fused_volume_wrt_pose_and_prior_matches_finite_differences():
 
 
 def test_grad_through_extraction_matches_finite_differences():
-    """Unrolled GD and L-BFGS's implicit adjoint both match finite differences of the optimum.
+    """Unrolled GD and the implicit adjoints of Newton and L-BFGS all match finite differences.
 
     The optimum's sensitivity does not depend on the solver, and the finite differences use the
-    fixed-step (hence smooth in its input) gradient descent run to convergence: a float32 L-BFGS stops
-    within ~sqrt(eps) of the optimum, too coarse for differences of 1e-5."""
+    fixed-step (hence smooth in its input) gradient descent run to convergence: a float32 quasi-Newton
+    solve stops within ~sqrt(eps) of the optimum, too coarse for differences of 1e-5."""
     cfg = small_config(12, 9, num_bins=32, gd_steps=300)
     k = intrinsics_for(12, 9)
     plane = Plane([0.2, 0.1, -1.0], -1.5, seed=5)
@@ -152,12 +166,15 @@ def test_grad_through_extraction_matches_finite_differences():
         return jnp.mean(e.depth)
 
     g_gd = jax.grad(loss)(logits0, "gd")
+    g_newton = jax.grad(loss)(logits0, "newton")
     g_lbfgs = jax.grad(loss)(logits0, "lbfgs")
-    assert np.all(np.isfinite(np.asarray(g_gd))) and np.all(np.isfinite(np.asarray(g_lbfgs)))
+    for g in (g_gd, g_newton, g_lbfgs):
+        assert np.all(np.isfinite(np.asarray(g)))
     for i in [(4, 6, int(centre[4, 6]) + 1), (2, 3, int(centre[2, 3]) - 1), (7, 10, int(centre[7, 10]))]:
         fd = _fd(lambda x, i=i: loss(logits0.at[i].set(x[0]), "gd"), np.array([float(logits0[i])]), 5e-2)[0]
         assert abs(fd) > 1e-5  # the entry matters
         np.testing.assert_allclose(float(g_gd[i]), fd, rtol=0.1)
+        np.testing.assert_allclose(float(g_newton[i]), fd, rtol=0.1)
         np.testing.assert_allclose(float(g_lbfgs[i]), fd, rtol=0.1)
 
 

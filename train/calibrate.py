@@ -66,7 +66,7 @@ def tune_lambda(network: PriorNetwork, frames, config: fj.FusionConfig) -> dict[
             state = fj.add_frame(state, f.image, f.world_from_camera, kf.intrinsics, config)
         for lam in LAMBDA_GRID:
             cfg = dataclasses.replace(config, lambda_normal=lam)
-            reg, solver = ("normals", "lbfgs") if lam > 0 else ("none", "none")
+            reg, solver = ("normals", "newton") if lam > 0 else ("none", "none")
             depth = fj.extract(state, kf.intrinsics, cfg, reg, "argmax", solver).depth
             scores[lam].append(depth_metrics(np.asarray(depth), kf.depth)["l1_rel"])
     return {lam: float(np.mean(v)) for lam, v in scores.items()}

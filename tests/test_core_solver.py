@@ -1,0 +1,174 @@
+"""The Newton solver's parts: 5-point stencils, multigrid, the regularisers' Hessians, the KDE curvature."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+from _scenes import intrinsics_for, small_config
+
+import fusion_jax as fj
+from fusion_jax._stencil import prolong, restrict
+
+SHAPES = [(5, 7), (6, 8), (9, 12), (16, 11)]
+
+
+def random_stencil(shape, seed=0, coupling=1.0):
+    """A diagonally dominant (so positive definite) symmetric stencil with random couplings."""
+    rng = np.random.default_rng(seed)
+    h, w = shape
+    right = -coupling * rng.uniform(0.2, 1.0, (h, w - 1))
+    down = -coupling * rng.uniform(0.2, 1.0, (h - 1, w))
+    centre = np.zeros(shape)
+    centre[:, :-1] -= right
+    centre[:, 1:] -= right
+    centre[:-1] -= down
+    centre[1:] -= down
+    centre += rng.uniform(1e-3, 1e-2, shape)
+    return fj.Stencil(*(jnp.asarray(a, jnp.float32) for a in (centre, right, down)))
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_stencil_is_a_symmetric_matrix(shape):
+    s = random_stencil(shape)
+    m = np.asarray(s.as_matrix())
+    np.testing.assert_allclose(m, m.T, atol=1e-6)
+    v = np.random.default_rng(1).normal(size=shape).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(s.mv(jnp.asarray(v))).ravel(), m @ v.ravel(), rtol=1e-5, atol=1e-5)
+    assert np.linalg.eigvalsh(m).min() > 0
+
+
+@pytest.mark.parametrize("shape", SHAPES)
+def test_restrict_is_the_transpose_of_prolong_and_coarsening_is_galerkin(shape):
+    rng = np.random.default_rng(2)
+    fine = jnp.asarray(rng.normal(size=shape), jnp.float32)
+    coarse = jnp.asarray(rng.normal(size=((shape[0] + 1) // 2, (shape[1] + 1) // 2)), jnp.float32)
+    lhs = float(jnp.sum(prolong(coarse, shape) * fine))
+    rhs = float(jnp.sum(coarse * restrict(fine)))
+    assert abs(lhs - rhs) < 1e-4 * (1 + abs(lhs))
+    s = random_stencil(shape)
+    np.testing.assert_allclose(
+        np.asarray(s.coarsen().mv(coarse)),
+        np.asarray(restrict(s.mv(prolong(coarse, shape)))),
+        rtol=1e-5,
+        atol=1e-5,
+    )
+
+
+def test_multigrid_v_cycle_is_symmetric_positive_definite():
+    s = random_stencil((24, 32), seed=3)
+    mg = fj.Multigrid(s)
+    assert len(mg.levels) > 1
+    m = np.asarray(jax.vmap(lambda e: mg.mv(e.reshape(24, 32)).ravel())(jnp.eye(24 * 32)))
+    np.testing.assert_allclose(m, m.T, atol=1e-4 * np.abs(m).max())
+    assert np.linalg.eigvalsh(0.5 * (m + m.T)).min() > 0
+
+
+def normal_problem(h=48, w=64, lam=1e7):
+    """The normal term's Hessian of a tilted plane with a few masked pixels, plus the KDE's 1 / sigma^2."""
+    cfg = small_config(w, h)
+    k = intrinsics_for(w, h)
+    rng = np.random.default_rng(4)
+    normals = np.tile(np.array([0.3, 0.2, -1.0]) / np.linalg.norm([0.3, 0.2, -1.0]), (h, w, 1))
+    normals = normals + 0.05 * rng.normal(size=normals.shape)
+    boundaries = (rng.uniform(size=(h, w)) > 0.97).astype(np.float32)
+    hess = fj.normal_cost_hessian(
+        jnp.asarray(normals, jnp.float32), jnp.asarray(boundaries), k.rays(h, w), cfg
+    )
+    centre = 1.0 / cfg.kde_sigma**2 + lam * hess.centre
+    return fj.Stencil(centre, lam * hess.right, lam * hess.down)
+
+
+def test_multigrid_cg_solves_the_ill_conditioned_normal_system():
+    s = normal_problem()
+    b = jnp.asarray(np.random.default_rng(5).normal(size=s.centre.shape), jnp.float32)
+
+    def residual(x):
+        return float(jnp.linalg.norm(s.mv(x) - b) / jnp.linalg.norm(b))
+
+    # 10 steps reach 2.5e-3, near float32's floor for entries of 1e7 (20 steps: 1.4e-3).
+    assert residual(fj.solve_stencil(s, b, 10)) < 1e-2
+
+    # Jacobi-preconditioned CG, the same 10 steps: far from it (the system is as hard as a Laplacian).
+    def jacobi_cg(steps):
+        x, r = jnp.zeros_like(b), b
+        z = r / s.centre
+        p, rz = z, jnp.sum(r * z)
+        for _ in range(steps):
+            ap = s.mv(p)
+            alpha = rz / jnp.sum(p * ap)
+            x, r = x + alpha * p, r - alpha * ap
+            z = r / s.centre
+            rz, rz_old = jnp.sum(r * z), rz
+            p = z + (rz / rz_old) * p
+        return x
+
+    assert residual(jacobi_cg(10)) > 10 * residual(fj.solve_stencil(s, b, 10))
+
+
+def test_normal_cost_hessian_matches_autodiff():
+    h, w = 6, 7
+    cfg = small_config(w, h)
+    rng = np.random.default_rng(6)
+    normals = jnp.asarray(rng.normal(size=(h, w, 3)), jnp.float32)
+    boundaries = jnp.asarray(rng.uniform(size=(h, w)), jnp.float32)
+    rays = intrinsics_for(w, h).rays(h, w)
+    dense = jax.hessian(lambda d: fj.normal_cost(d.reshape(h, w), normals, boundaries, rays, cfg))(
+        jnp.ones(h * w)
+    )
+    stencil = fj.normal_cost_hessian(normals, boundaries, rays, cfg).as_matrix()
+    np.testing.assert_allclose(np.asarray(stencil), np.asarray(dense), rtol=1e-4, atol=1e-4)
+
+
+def test_tv_majoriser_is_tangent_and_above_the_cost():
+    rng = np.random.default_rng(7)
+    d = jnp.asarray(rng.uniform(1.0, 2.0, (8, 9)), jnp.float32).at[:, 4:].add(0.5)
+    s = fj.tv_cost_majoriser(d)
+    g = jax.grad(fj.tv_cost)(d)
+    for scale in (1e-3, 1e-2, 0.3):
+        delta = jnp.asarray(rng.normal(size=d.shape) * scale, jnp.float32)
+        bound = fj.tv_cost(d) + jnp.sum(g * delta) + 0.5 * jnp.sum(delta * s.mv(delta))
+        assert float(fj.tv_cost(d + delta)) <= float(bound) + 1e-4
+    assert np.linalg.eigvalsh(np.asarray(s.as_matrix())).min() > -1e-3
+
+
+def test_kde_curvature_matches_autodiff_and_is_bounded():
+    cfg = small_config(4, 3, num_bins=16, min_depth=0.5, max_depth=4.0)
+    rng = np.random.default_rng(8)
+    p = jax.nn.softmax(jnp.asarray(rng.normal(size=(3, 4, 16)) * 2, jnp.float32), -1)
+    d = jnp.asarray(rng.uniform(0.6, 3.5, (3, 4)), jnp.float32)
+    log_p = jnp.log(p)
+    second = jax.vmap(jax.vmap(jax.grad(jax.grad(lambda lp, x: -fj.kde_log_pdf(jnp.exp(lp), x, cfg), 1), 1)))(
+        log_p, d
+    )
+    curvature = fj.kde_neg_log_pdf_curvature(log_p, d, cfg)
+    np.testing.assert_allclose(np.asarray(curvature), np.asarray(second), rtol=1e-3, atol=1e-2)
+    assert float(curvature.max()) <= 1.0 / cfg.kde_sigma**2 + 1e-3
+
+
+class _Laplacian(fj.AbstractCoupling):
+    stencil: fj.Stencil
+
+    def gradient(self, y):
+        return self.stencil.mv(y)
+
+    def hessian(self, y):
+        return self.stencil
+
+
+@pytest.mark.parametrize("shape", [(12, 16), (17, 23)])
+def test_stencil_newton_finds_the_minimum_of_a_separable_plus_quadratic_cost(shape):
+    # c(y) = sum_i (y_i - t_i)^4 / 4 + (y_i - t_i)^2 / 2 + y^T A y / 2: strictly convex, nonquadratic part.
+    rng = np.random.default_rng(9)
+    target = jnp.asarray(rng.normal(size=shape), jnp.float32)
+    a = random_stencil(shape, seed=10, coupling=50.0)
+
+    def cost(y, args):
+        r = y - target
+        return jnp.sum(0.25 * r**4 + 0.5 * r**2) + 0.5 * jnp.sum(y * a.mv(y))
+
+    solver = fj.StencilNewton(1e-6, 1e-6, _Laplacian(a), curvature_bounds=(1.0, 100.0))
+    sol = optx.minimise(cost, solver, jnp.zeros(shape), max_steps=50, throw=False)
+    grad = jax.grad(cost)(sol.value, None)
+    assert float(jnp.abs(grad).max()) < 1e-3 * float(jnp.abs(jax.grad(cost)(jnp.zeros(shape), None)).max())
+    assert int(sol.stats["num_steps"]) < 30
