@@ -145,6 +145,10 @@ def main(argv=None) -> int:
         r[f"{key}_cost"] = float(result.cost)
         r[f"{key}_steps"] = int(result.steps)
     r["argmax_cost"] = float(extract("none").cost)
+    # The same solver stopped at a budget of 4 steps (not converged), for the record.
+    budget = dataclasses.replace(config, solver_max_steps=4)
+    r["extraction_4steps_ms"] = median_ms(lambda: extract("newton", budget).depth, args.repeats)
+    r["extraction_4steps_cost"] = float(extract("newton", budget).cost)
     # How converged: the same solve with a 100x tighter tolerance (L1-rel between the two depth maps).
     tight = extract(
         "newton", dataclasses.replace(config, solver_rtol=1e-6, solver_atol=1e-6, solver_max_steps=200)
