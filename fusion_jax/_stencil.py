@@ -18,7 +18,6 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 from jaxtyping import Array, Float
 
 # Coarsening stops at this many unknowns; that grid is solved densely.
@@ -61,14 +60,6 @@ class Stencil(eqx.Module):
         """The dense matrix (for the coarsest grid, and for tests)."""
         h, w = self.centre.shape
         return jax.vmap(lambda e: self.mv(e.reshape(h, w)).ravel(), out_axes=1)(jnp.eye(h * w))
-
-    def operator(self) -> lx.FunctionLinearOperator:
-        """A as a lineax operator (symmetric; positive definite when the centre dominates)."""
-        return lx.FunctionLinearOperator(
-            self.mv,
-            jax.ShapeDtypeStruct(self.centre.shape, self.centre.dtype),
-            tags=(lx.symmetric_tag, lx.positive_semidefinite_tag),
-        )
 
 
 def pad_sides(x: Float[Array, "H W"], *, top=0, bottom=0, left=0, right=0) -> Float[Array, "H2 W2"]:
@@ -123,14 +114,8 @@ class Multigrid(eqx.Module):
         a = self.levels[level]
         # Symmetric: one pre- and one post-smoothing step with the same weight, P and P^T.
         x = JACOBI_WEIGHT * r / a.centre
-        # Barriers materialise each level's residual and correction: without them XLA fuses the levels
-        # into one another and recomputes the finer stencils inside every coarse tap.
-        coarse = _barrier(self._cycle(_barrier(restrict(r - a.mv(x))), level + 1))
-        x = _barrier(x + COARSE_WEIGHT * prolong(coarse, r.shape))
+        x = x + COARSE_WEIGHT * prolong(self._cycle(restrict(r - a.mv(x)), level + 1), r.shape)
         return x + JACOBI_WEIGHT * (r - a.mv(x)) / a.centre
-
-
-_barrier = jax.lax.optimization_barrier
 
 
 def solve_stencil(stencil: Stencil, rhs: Float[Array, "H W"], steps: int) -> Float[Array, "H W"]:
