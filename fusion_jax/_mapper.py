@@ -19,6 +19,7 @@ from jaxtyping import Array, Float, Int
 
 from ._camera import Intrinsics, relative_pose
 from ._checks import check_array
+from ._compile import jit
 from ._config import FusionConfig
 from ._extraction import Extraction, Init, Regulariser, Solver, argmax_depth, extract_depth
 from ._fusion import fuse, fuse_log_likelihood
@@ -57,7 +58,7 @@ def _check_prior(prior: Prior, config: FusionConfig) -> Prior:
     return prior
 
 
-@eqx.filter_jit
+@jit
 def _init_keyframe(image, pose, prior, config, previous, intrinsics):
     probabilities = prior.probabilities / jnp.sum(prior.probabilities, axis=-1, keepdims=True)
     if previous is not None:
@@ -85,10 +86,10 @@ def init_keyframe(
     return _init_keyframe(image, pose, prior, config, previous, intrinsics)
 
 
-_normalise = eqx.filter_jit(normalise_image)  # its own jit: see normalised_cost_volume
+_normalise = jit(normalise_image)  # its own jit: see normalised_cost_volume
 
 
-@eqx.filter_jit
+@jit
 def _add_frame(state, keyframe_normalised, reference_normalised, pose, intrinsics, config):
     reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
     ssd, valid = normalised_cost_volume(
@@ -114,7 +115,7 @@ def add_frame(
     return _add_frame(state, _normalise(state.image), _normalise(image), pose, intrinsics, config)
 
 
-@eqx.filter_jit
+@jit
 def _inlier_fraction(state, keyframe_normalised, reference_normalised, pose, intrinsics, config):
     reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
     depth = argmax_depth(state.probabilities, config)
@@ -144,7 +145,7 @@ def needs_new_keyframe(fraction, config: FusionConfig) -> bool:
     return bool(fraction < config.keyframe_inlier_fraction)
 
 
-@eqx.filter_jit
+@jit
 def extract(
     state: KeyframeState,
     intrinsics: Intrinsics,

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 # Coarsening stops at this many unknowns; that grid is solved densely.
-COARSEST = 64
+COARSEST = 16
 # Damped-Jacobi weight of the smoother, and over-correction of the piecewise-constant coarse-grid step
 # (aggregation under-estimates smooth errors; both values measured on the 256x192 normal-term Hessian).
 JACOBI_WEIGHT = 0.7

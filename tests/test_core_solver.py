@@ -86,10 +86,10 @@ def test_multigrid_cg_solves_the_ill_conditioned_normal_system():
     def residual(x):
         return float(jnp.linalg.norm(s.mv(x) - b) / jnp.linalg.norm(b))
 
-    # 10 steps reach 2.5e-3, near float32's floor for entries of 1e7 (20 steps: 1.4e-3).
-    assert residual(fj.solve_stencil(s, b, 10)) < 1e-2
+    # 15 steps reach 1.4e-3, near float32's floor for entries of 1e7 (10 steps: 1.9e-2).
+    assert residual(fj.solve_stencil(s, b, 15)) < 5e-3
 
-    # Jacobi-preconditioned CG, the same 10 steps: far from it (the system is as hard as a Laplacian).
+    # Jacobi-preconditioned CG, the same 15 steps: far from it (the system is as hard as a Laplacian).
     def jacobi_cg(steps):
         x, r = jnp.zeros_like(b), b
         z = r / s.centre
@@ -103,7 +103,7 @@ def test_multigrid_cg_solves_the_ill_conditioned_normal_system():
             p = z + (rz / rz_old) * p
         return x
 
-    assert residual(jacobi_cg(10)) > 10 * residual(fj.solve_stencil(s, b, 10))
+    assert residual(jacobi_cg(15)) > 10 * residual(fj.solve_stencil(s, b, 15))
 
 
 def test_normal_cost_hessian_matches_autodiff():

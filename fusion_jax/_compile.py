@@ -1,0 +1,49 @@
+"""``jit``: ``equinox.filter_jit`` for the core's entry points, without XLA:CPU's YNNPACK fusions.
+
+XLA:CPU (jaxlib 0.10) hands reductions to experimental YNNPACK fusions, which keep the KDE's sums over
+the 64 bins out of the loops that compute their terms: every term is written to memory and read back.
+On the 2-core benchmark machine the depth extraction ran 1.4x slower with them (161-168 ms against
+111-116 ms) and the paper's gradient descent 1.7-3.7x slower, with the slow case varying from process
+to process. The option is passed per compilation, so it changes nothing outside the functions
+decorated here; other backends, and XLA versions without the option, compile as usual.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax
+
+_NO_YNN_FUSIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+@functools.cache
+def _compiler_options() -> dict[str, str] | None:
+    if jax.default_backend() != "cpu":
+        return None
+    try:  # XLA versions before YNNPACK fusions reject the option: nothing to switch off there
+        jax.jit(lambda x: x + 1, compiler_options=_NO_YNN_FUSIONS).lower(1.0).compile()
+    except (RuntimeError, ValueError):
+        return None
+    return _NO_YNN_FUSIONS
+
+
+def jit(fun):
+    """``eqx.filter_jit(fun)``, compiled with the options above (chosen at the first call).
+
+    JAX takes compiler options only for a top-level compilation: called inside another transformation
+    (``jax.grad``, an outer ``jax.jit``), the function compiles as a plain ``filter_jit``.
+    """
+    plain = eqx.filter_jit(fun)
+
+    @functools.cache
+    def top_level():
+        return eqx.filter_jit(fun, compiler_options=_compiler_options())
+
+    @functools.wraps(fun)
+    def wrapper(*args, **kwargs):
+        traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((args, kwargs)))
+        return (plain if traced else top_level())(*args, **kwargs)
+
+    return wrapper
