@@ -29,6 +29,7 @@ implicit adjoint (the implicit function theorem at the optimum, solved with conj
 
 from __future__ import annotations
 
+import functools
 from typing import Literal
 
 import equinox as eqx
@@ -152,6 +153,19 @@ class RegulariserCoupling(AbstractCoupling):
         return Stencil(lam * h.centre, lam * h.right, lam * h.down)
 
 
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _with_known_value(fn, value, *args):
+    """fn(*args) when its value is already known: the primal returns ``value``, derivatives are fn's."""
+    return value
+
+
+@_with_known_value.defjvp
+def _with_known_value_jvp(fn, primals, tangents):
+    value, *args = primals
+    _, *t_args = tangents
+    return value, jax.jvp(fn, tuple(args), tuple(t_args))[1]
+
+
 def extract_depth(
     probabilities: Float[Array, "H W K"],
     normals: Float[Array, "H W 3"],
@@ -200,8 +214,17 @@ def extract_depth(
             tags=frozenset({lx.symmetric_tag, lx.positive_semidefinite_tag}),
         )
         depth = jnp.clip(sol.value, config.min_depth, config.max_depth)
-        # The solver's last accepted cost is the cost of its solution; it changes only if clipping did.
-        final = jax.lax.cond(jnp.any(depth != sol.value), lambda: cost(depth), lambda: sol.state.f_info.f)
+        # The solver's last accepted cost is the cost of its solution unless clipping moved it: reuse it
+        # (one KDE pass saved). Its derivatives are those of c at fixed depth: at the optimum dc/dd = 0
+        # (and clipped pixels do not move), so that is the whole derivative (the envelope theorem).
+        clipped = jnp.any(depth != sol.value)
+        known = jax.lax.cond(clipped, lambda: cost(depth), lambda: sol.state.f_info.f)
+        fixed = jax.lax.stop_gradient(depth)
+        final = _with_known_value(
+            functools.partial(extraction_cost, config=config, regulariser=regulariser),
+            jax.lax.stop_gradient(known),
+            *(fixed, log_p, normals, boundaries, rays),
+        )
         return Extraction(depth, final, sol.stats["num_steps"].astype(jnp.int32))
 
     diag = preconditioner(d0, normals, boundaries, rays, config, regulariser)

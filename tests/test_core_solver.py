@@ -172,3 +172,21 @@ def test_stencil_newton_finds_the_minimum_of_a_separable_plus_quadratic_cost(sha
     grad = jax.grad(cost)(sol.value, None)
     assert float(jnp.abs(grad).max()) < 1e-3 * float(jnp.abs(jax.grad(cost)(jnp.zeros(shape), None)).max())
     assert int(sol.stats["num_steps"]) < 30
+
+
+def test_extraction_cost_gradient_matches_finite_differences():
+    # The Newton extraction reuses the solver's last cost; its derivative must still be dc*/dtheta.
+    cfg = small_config(12, 9, num_bins=32)
+    k = intrinsics_for(12, 9)
+    logits = jnp.asarray(np.random.default_rng(11).normal(size=(9, 12, 32)), jnp.float32)
+    normals = jnp.tile(jnp.array([0.0, 0.0, -1.0]), (9, 12, 1))
+
+    def cost(x):
+        return fj.extract_depth(jax.nn.softmax(x, -1), normals, jnp.zeros((9, 12)), k, cfg).cost
+
+    grad = jax.grad(cost)(logits)
+    for i in [(4, 6, 3), (2, 9, 17), (7, 1, 30)]:
+        # float32 costs near 270 resolve differences of ~3e-5: the difference quotient is good to ~1e-3.
+        fd = (float(cost(logits.at[i].add(3e-2))) - float(cost(logits.at[i].add(-3e-2)))) / 6e-2
+        assert abs(fd) > 5e-3
+        np.testing.assert_allclose(float(grad[i]), fd, rtol=0.05, atol=1.5e-3)
