@@ -138,31 +138,32 @@ def main(argv=None) -> int:
     def extract(solver, cfg=config):
         return fj.extract(state, k, cfg, "normals", "argmax", solver)
 
-    # The chosen solver (structured Newton, multigrid CG) to its tolerance; L-BFGS and the paper's GD.
-    for key, solver in (("extraction", "newton"), ("lbfgs", "lbfgs"), ("gd100", "gd")):
-        result = extract(solver)
-        r[f"{key}_ms"] = median_ms(lambda solver=solver: extract(solver).depth, args.repeats)
+    def measure(key, solver, cfg=config):
+        """Record ``key``_ms (median), _cost and _steps of one extraction; return its result."""
+        result = extract(solver, cfg)
+        r[f"{key}_ms"] = median_ms(lambda: extract(solver, cfg).depth, args.repeats)
         r[f"{key}_cost"] = float(result.cost)
         r[f"{key}_steps"] = int(result.steps)
+        return result
+
+    # The chosen solver (structured Newton, multigrid CG) to its tolerance; L-BFGS and the paper's GD.
+    newton = measure("extraction", "newton")
+    measure("lbfgs", "lbfgs")
+    measure("gd100", "gd")
     r["argmax_cost"] = float(extract("none").cost)
     # The same solver stopped at a budget of 4 steps (not converged), for the record.
-    budget = dataclasses.replace(config, solver_max_steps=4)
-    r["extraction_4steps_ms"] = median_ms(lambda: extract("newton", budget).depth, args.repeats)
-    r["extraction_4steps_cost"] = float(extract("newton", budget).cost)
+    measure("extraction_4steps", "newton", dataclasses.replace(config, solver_max_steps=4))
     # How converged: the same solve with a 100x tighter tolerance (L1-rel between the two depth maps).
     tight = extract(
         "newton", dataclasses.replace(config, solver_rtol=1e-6, solver_atol=1e-6, solver_max_steps=200)
     )
-    base = extract("newton")
-    r["extraction_l1_rel_to_tight_solve"] = float(jnp.mean(jnp.abs(base.depth - tight.depth) / tight.depth))
+    r["extraction_l1_rel_to_tight_solve"] = float(jnp.mean(jnp.abs(newton.depth - tight.depth) / tight.depth))
     r["extraction_tight_cost"] = float(tight.cost)
     if network is not None and "lambda_normal" in network.metadata:
         # The weight ``make eval`` uses with the shipped network (calibrated, stored in the checkpoint).
         lam = float(network.metadata["lambda_normal"])
-        cal = dataclasses.replace(config, lambda_normal=lam)
         r["extraction_calibrated_lambda"] = lam
-        r["extraction_calibrated_ms"] = median_ms(lambda: extract("newton", cal).depth, args.repeats)
-        r["extraction_calibrated_steps"] = int(extract("newton", cal).steps)
+        measure("extraction_calibrated", "newton", dataclasses.replace(config, lambda_normal=lam))
 
     if not args.no_network:
         from fusion_jax.network import DepthPriorNet
