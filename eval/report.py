@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -15,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import fusion_jax as fj  # noqa: E402
+from fusion_jax.data import atomic_dir  # noqa: E402
 
 from .run import EvaluationResult  # noqa: E402
 
@@ -178,11 +176,9 @@ def _pdf_figure(result: EvaluationResult, config: fj.FusionConfig, path: Path):
 
 
 def write_report(result: EvaluationResult, sequence: str, config: fj.FusionConfig, out_dir: Path) -> Path:
-    """Write tables.md, metrics.json and the figures into ``out_dir`` atomically (temp folder + rename)."""
+    """Write tables.md, metrics.json and the figures into ``out_dir`` atomically (``atomic_dir``)."""
     out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.tmp-", dir=out_dir.parent))
-    try:
+    with atomic_dir(out_dir) as tmp:
         (tmp / "tables.md").write_text(markdown_tables(result, sequence) + "\n")
         (tmp / "metrics.json").write_text(json.dumps(metrics_json(result, sequence), indent=1) + "\n")
         if result.keyframes:
@@ -190,11 +186,4 @@ def write_report(result: EvaluationResult, sequence: str, config: fj.FusionConfi
             for j in picks:
                 _depth_figure(result, j, tmp / f"depth_keyframe{j:02d}.png")
             _pdf_figure(result, config, tmp / "pdfs.png")
-        if out_dir.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old-", dir=out_dir.parent))
-            os.rename(out_dir, old / "x")
-            shutil.rmtree(old, ignore_errors=True)
-        os.rename(tmp, out_dir)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return out_dir

@@ -45,6 +45,7 @@ from ._photometric import (
 from ._prior import Prior, constant_prior, uniform_prior
 from ._regularisers import normal_cost, normal_cost_hessian, normal_residuals, tv_cost, tv_cost_majoriser
 from ._stencil import Multigrid, Stencil, solve_stencil
+from ._uncertainty import depth_std, entropy
 
 __all__ = [
     "AbstractCoupling",
@@ -65,8 +66,10 @@ __all__ = [
     "bin_edges",
     "box_sum_3x3",
     "constant_prior",
+    "depth_std",
     "depth_to_bin",
     "distribution_to_occupancy",
+    "entropy",
     "expected_depth",
     "extract",
     "extract_depth",

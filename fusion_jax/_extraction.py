@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from ._bins import bin_depths
 from ._camera import Intrinsics
@@ -59,11 +59,17 @@ KDE_CURVATURE_FLOOR = 1e-2
 
 
 class Extraction(eqx.Module):
-    """An extracted depth map with its final cost c(d) and the number of solver steps taken."""
+    """An extracted depth map with its final cost c(d), the solver steps taken and whether it converged.
+
+    ``converged`` is optimistix's verdict (``RESULTS.successful``: the tolerance was met before the step
+    budget) for ``newton`` and ``lbfgs``; for ``gd`` (a fixed step count) whether its last step was
+    within the same tolerance, |delta d| <= atol + rtol |d| at every pixel; always true for ``none``.
+    """
 
     depth: Float[Array, "H W"]
     cost: Float[Array, ""]
     steps: Int[Array, ""]
+    converged: Bool[Array, ""]
 
 
 def argmax_depth(probabilities: Float[Array, "H W K"], config: FusionConfig) -> Float[Array, "H W"]:
@@ -191,7 +197,7 @@ def extract_depth(
         return extraction_cost(depth, log_p, normals, boundaries, rays, config, regulariser)
 
     if solver == "none":
-        return Extraction(d0, cost(d0), jnp.asarray(0, jnp.int32))
+        return Extraction(d0, cost(d0), jnp.asarray(0, jnp.int32), jnp.asarray(True))
 
     if solver == "newton":
         hessian = normal_cost_hessian(normals, boundaries, rays, config) if regulariser == "normals" else None
@@ -225,7 +231,9 @@ def extract_depth(
             jax.lax.stop_gradient(known),
             *(fixed, log_p, normals, boundaries, rays),
         )
-        return Extraction(depth, final, sol.stats["num_steps"].astype(jnp.int32))
+        return Extraction(
+            depth, final, sol.stats["num_steps"].astype(jnp.int32), sol.result == optx.RESULTS.successful
+        )
 
     diag = preconditioner(d0, normals, boundaries, rays, config, regulariser)
 
@@ -233,11 +241,16 @@ def extract_depth(
         eta = config.gd_step_size_tv if regulariser == "tv" else config.gd_step_size
         grad = jax.grad(cost)
 
-        def step(_, d):
-            return d - eta * grad(d) / diag
+        def step(_, carry):
+            d, _ = carry
+            delta = eta * grad(d) / diag
+            return d - delta, delta
 
-        depth = jnp.clip(jax.lax.fori_loop(0, config.gd_steps, step, d0), config.min_depth, config.max_depth)
-        return Extraction(depth, cost(depth), jnp.asarray(config.gd_steps, jnp.int32))
+        d_end, last = jax.lax.fori_loop(0, config.gd_steps, step, (d0, jnp.zeros_like(d0)))
+        depth = jnp.clip(d_end, config.min_depth, config.max_depth)
+        small = jnp.abs(last) <= config.solver_atol + config.solver_rtol * jnp.abs(d_end)
+        converged = jnp.all(small) & (config.gd_steps > 0)
+        return Extraction(depth, cost(depth), jnp.asarray(config.gd_steps, jnp.int32), converged)
 
     scale = jax.lax.rsqrt(diag)
     shapes = pyramid_shapes(h, w)
@@ -281,7 +294,8 @@ def extract_depth(
     # Depths outside the bin range have no support in the volume (only Gaussian tails): clip them.
     depth = jnp.clip(z_depth + scale * polish.value, config.min_depth, config.max_depth)
     steps = sol.stats["num_steps"] + polish.stats["num_steps"]
-    return Extraction(depth, cost(depth), steps.astype(jnp.int32))
+    # The polish has a small fixed budget by design: convergence is the main solve's.
+    return Extraction(depth, cost(depth), steps.astype(jnp.int32), sol.result == optx.RESULTS.successful)
 
 
 def pyramid_shapes(height: int, width: int, coarsest: int = 3) -> list[tuple[int, int]]:

@@ -6,6 +6,7 @@ footprint (no averaging across edges; see ``_io.py``), intrinsics scaled with ``
 Bad input raises ``DataError`` with a one-line message naming the file or value.
 """
 
+from ._atomic import atomic_dir
 from ._download import TUM_SEQUENCES, TumSequence, resolve_tum_sequence
 from ._frame import DataError, Frame, Sequence
 from ._scannet import load_scannet
@@ -31,6 +32,7 @@ __all__ = [
     "Sequence",
     "TumSequence",
     "associate",
+    "atomic_dir",
     "boundaries_from_depth",
     "calibration_for",
     "interpolate_pose",

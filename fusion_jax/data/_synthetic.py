@@ -20,14 +20,12 @@ boundary, from ``boundaries_from_depth`` at full resolution) and ``scene.json`` 
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from ._atomic import atomic_dir
 from ._frame import DataError
 from ._targets import boundaries_from_depth
 from ._tum import matrix_to_quat
@@ -419,20 +417,11 @@ def write_synthetic_sequence(
             return out
         if meta is None or meta.get("generator") != want["generator"]:
             raise DataError(f"{out} exists and is not a synthetic sequence folder (no matching scene.json)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
-        _write_into(tmp, int(seed), int(num_frames), int(width), int(height))
-        if out.exists():  # an older or different synthetic sequence: swap it out
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-            os.rename(out, old / "x")
-            shutil.rmtree(old, ignore_errors=True)
-        try:
-            os.rename(tmp, out)
-        except OSError:
-            # Someone else finished the same folder first: keep theirs if it matches.
-            if _read_meta(out) != want:
-                raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        with atomic_dir(out) as tmp:
+            _write_into(tmp, int(seed), int(num_frames), int(width), int(height))
+    except OSError:
+        # Someone else finished the same folder first: keep theirs if it matches.
+        if _read_meta(out) != want:
+            raise
     return out
