@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import re
 import sys
@@ -23,14 +24,24 @@ SYNTHETIC_DEFAULT = "synthetic"
 SYNTHETIC_FRAMES = 40
 
 
-def positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"FRAMES must be a positive integer, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"FRAMES must be a positive integer, got {text!r}")
-    return value
+def _argument(parse, ok, message: str):
+    """An argparse type: ``parse(text)``, refused with ``message`` (formatted with the text) unless ``ok``."""
+
+    def convert(text: str):
+        try:
+            value = parse(text)
+        except ValueError:
+            value = None
+        if value is None or not ok(value):
+            raise argparse.ArgumentTypeError(message.format(repr(text)))
+        return value
+
+    return convert
+
+
+positive_int = _argument(int, lambda v: v > 0, "FRAMES must be a positive integer, got {}")
+weight = _argument(float, lambda v: math.isfinite(v) and v >= 0, "a weight must be finite and >= 0, got {}")
+seconds = _argument(float, math.isfinite, "--time-offset must be a finite number of seconds, got {}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,14 +63,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="network checkpoint file (default: the shipped one)")
     p.add_argument(
         "--lambda-normal",
-        type=float,
+        type=weight,
         default=None,
         help="normal-term weight (default: the network's calibrated value, else the paper's 1e7)",
     )
     p.add_argument(
-        "--drop-unmatched",
+        "--strict",
         action="store_true",
-        help="skip RGB frames with no depth frame within 0.02 s (default: an error naming the frame)",
+        help="an RGB frame that gets no depth frame in the association is an error (default: skipped "
+        "and counted, as TUM's associate.py does)",
+    )
+    p.add_argument(
+        "--time-offset",
+        type=seconds,
+        default=0.0,
+        metavar="SECONDS",
+        help="added to the ground-truth timestamps before the poses are read (associate.py's --offset); "
+        "default 0",
     )
     p.add_argument("--no-download", action="store_true", help="never download a missing TUM sequence")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -94,10 +114,22 @@ def load_sequence(args, config: fj.FusionConfig):
     else:
         folder = resolve_tum_sequence(args.seq, args.tum_root, download=not args.no_download)
         name = args.seq
-    sequence = load_tum(folder, config=config, max_frames=args.frames, drop_unmatched=args.drop_unmatched)
+    sequence = load_tum(
+        folder, config=config, max_frames=args.frames, strict=args.strict, time_offset=args.time_offset
+    )
     if len(sequence.frames) < 2:
-        raise DataError(f"{folder}: need at least 2 usable frames, got {len(sequence.frames)}")
+        d = sequence.dropped
+        raise DataError(
+            f"{folder}: need at least 2 usable frames, got {len(sequence.frames)} "
+            f"({d.get('no_pose', 0)} RGB frames dropped for lying outside the ground-truth time span, "
+            f"{d.get('no_depth', 0)} for having no depth frame)"
+        )
     return name, sequence
+
+
+def _dropped_text(dropped: dict[str, int]) -> str:
+    what = {"no_depth": "no depth frame", "no_pose": "no ground-truth pose"}
+    return ", ".join(f"{v} with {what.get(k, k)}" for k, v in dropped.items() if v) or "none"
 
 
 def main(argv=None) -> int:
@@ -105,6 +137,24 @@ def main(argv=None) -> int:
     if args.path is not None and args.seq is not None:
         print("error: give --seq or --path, not both", file=sys.stderr)
         return 2
+    out = Path(args.out)
+    try:
+        return _run(args, out)
+    except KeyboardInterrupt:
+        # Results are written into a temporary folder and renamed into place: nothing half-written.
+        print(f"error: interrupted; {out}/{_safe_name(args)} unchanged", file=sys.stderr)
+        return 130
+
+
+def _safe_name(args) -> str:
+    if args.path is not None:
+        name = Path(args.path).name
+    else:
+        name = args.seq or SYNTHETIC_DEFAULT
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
+
+
+def _run(args, out_root: Path) -> int:
     from .priors import make_prior_source
     from .report import markdown_tables, write_report
     from .run import evaluate_sequence
@@ -122,11 +172,12 @@ def main(argv=None) -> int:
         return 2
     result = evaluate_sequence(sequence.frames, prior_source, config, progress=not args.no_progress)
     result.lambda_normal = config.lambda_normal
-    out = write_report(result, name, config, Path(args.out) / re.sub(r"[^A-Za-z0-9_.-]", "_", name))
+    result.dropped = dict(sequence.dropped)
+    out = write_report(result, name, config, out_root / re.sub(r"[^A-Za-z0-9_.-]", "_", name))
     print(markdown_tables(result, name))
-    dropped = ", ".join(f"{k}: {v}" for k, v in sequence.dropped.items() if v) or "none"
     print(
-        f"done: {len(result.keyframes)} keyframes from {result.frames} frames (dropped {dropped}) "
+        f"done: {len(result.keyframes)} keyframes from {result.frames} frames "
+        f"(RGB frames dropped: {_dropped_text(sequence.dropped)}) "
         f"in {result.wall_time_s:.1f} s; results in {out}/"
     )
     return 0

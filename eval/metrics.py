@@ -49,11 +49,16 @@ def depth_metrics(pred: Float[np.ndarray, "H W"], gt: Float[np.ndarray, "H W"]) 
 
 
 def average_metrics(per_map: list[dict[str, float]]) -> dict[str, float]:
-    """Mean of each metric over maps (keyframes), skipping maps with no valid pixel."""
-    rows = [m for m in per_map if np.isfinite(m["l1_rel"])]
+    """Mean of each metric over the maps (keyframes) whose metrics are all finite.
+
+    ``keyframes`` counts the maps averaged and ``failed`` the maps left out (no valid ground-truth pixel,
+    or a non-finite metric): never dropped without a count.
+    """
+    rows = [m for m in per_map if all(np.isfinite(m[k]) for k in METRICS)]
+    counts = {"keyframes": len(rows), "failed": len(per_map) - len(rows)}
     if not rows:
-        return {k: float("nan") for k in METRICS}
-    return {k: float(np.mean([m[k] for m in rows])) for k in METRICS}
+        return {**{k: float("nan") for k in METRICS}, **counts}
+    return {**{k: float(np.mean([m[k] for m in rows])) for k in METRICS}, **counts}
 
 
 def pooled_metrics(sums: list[dict[str, float]]) -> dict[str, float]:

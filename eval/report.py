@@ -74,6 +74,14 @@ def markdown_tables(result: EvaluationResult, sequence: str) -> str:
         "Metrics are averaged over keyframes (pooled figures in metrics.json).",
         "",
     ]
+    unconverged = result.unconverged()
+    if unconverged:
+        rows = ", ".join(f"{k} {v}" for k, v in unconverged.items())
+        lines += [f"Extractions that stopped at the step cap, unconverged (keyframes per row): {rows}.", ""]
+    failed = {f"{t}/{r}": m["failed"] for t in TITLES for r, m in result.table(t).items() if m["failed"]}
+    if failed:
+        rows = ", ".join(f"{k} {v}" for k, v in failed.items())
+        lines += [f"Keyframes left out of the averages (no valid ground truth or a NaN metric): {rows}.", ""]
     for table in ("fusion", "regularisation", "warping"):
         rows = result.table(table)
         lines += [f"## {TITLES[table]}", ""]
@@ -103,12 +111,23 @@ def metrics_json(result: EvaluationResult, sequence: str) -> dict:
         wall_time_s=result.wall_time_s,
         averaging="mean over keyframes of per-keyframe metrics; 'pooled' holds all valid pixels together",
         pooled={t: result.pooled(t) for t in ("fusion", "regularisation", "warping")},
+        stage_times_s=result.stage_times_s,
+        dropped=result.dropped,
+        unconverged=result.unconverged(),
+        failed_keyframes=sum(
+            1 for k in result.keyframes if any(not np.isfinite(m["l1_rel"]) for m in k.metrics.values())
+        ),
         per_keyframe=[
             {
                 "name": k.name,
                 "index": k.index,
                 "frames_fused": k.frames_fused,
                 "fused_l1_rel": k.metrics[("fusion", "fused")]["l1_rel"],
+                "rows": {
+                    f"{t}/{r}": {**k.metrics[(t, r)], **k.solves[(t, r)]}
+                    for (t, r) in k.metrics
+                    if (t, r) in k.solves
+                },
             }
             for k in result.keyframes
         ],

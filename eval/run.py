@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import time
 
+import jax
 import numpy as np
 from tqdm import tqdm
 
@@ -54,6 +55,7 @@ class KeyframeResult:
     frames_fused: int
     metrics: dict[tuple[str, str], dict[str, float]]
     sums: dict[tuple[str, str], dict[str, float]]
+    solves: dict[tuple[str, str], dict[str, int | bool]]  # each row's extraction: steps, converged
     image: np.ndarray
     gt: np.ndarray
     depths: dict[tuple[str, str], np.ndarray]
@@ -68,6 +70,19 @@ class EvaluationResult:
     wall_time_s: float
     prior: str
     lambda_normal: float | None = None
+    # Wall time of each stage, in seconds: network (priors), photometric (add_frame and the keyframe
+    # policy's inlier test), warping (new keyframes from old volumes), extraction.
+    stage_times_s: dict[str, float] = dataclasses.field(default_factory=dict)
+    dropped: dict[str, int] = dataclasses.field(default_factory=dict)
+
+    def unconverged(self) -> dict[str, int]:
+        """Per table row "table/row", the number of keyframes whose extraction stopped unconverged."""
+        out = {}
+        for t, r in VARIANTS:
+            n = sum(1 for k in self.keyframes if (t, r) in k.solves and not k.solves[(t, r)]["converged"])
+            if n:
+                out[f"{t}/{r}"] = n
+        return out
 
     def rows(self, table: str) -> list[str]:
         """The rows of ``table`` that every keyframe has (no "constant" row without a histogram)."""
@@ -84,20 +99,44 @@ class EvaluationResult:
         return {row: pooled_metrics([k.sums[(name, row)] for k in self.keyframes]) for row in self.rows(name)}
 
 
+class _Stopwatch:
+    """Seconds spent per stage; each stage blocks on its JAX results so async dispatch is not misbooked."""
+
+    def __init__(self):
+        self.times = {"network": 0.0, "photometric": 0.0, "warping": 0.0, "extraction": 0.0}
+
+    def run(self, stage: str, fn, *args, **kwargs):
+        start = time.perf_counter()
+        out = jax.block_until_ready(fn(*args, **kwargs))
+        self.times[stage] += time.perf_counter() - start
+        return out
+
+
 class _Keyframe:
     """The five volumes of the current keyframe."""
 
-    def __init__(self, index, frame: Frame, prior_source: PriorSource, config, previous: _Keyframe | None):
-        self.index, self.frame, self.config = index, frame, config
+    def __init__(
+        self,
+        index,
+        frame: Frame,
+        prior_source: PriorSource,
+        config,
+        previous: _Keyframe | None,
+        clock: _Stopwatch,
+    ):
+        self.index, self.frame, self.config, self.clock = index, frame, config, clock
         k = frame.intrinsics
-        prior = prior_source(frame.image)
+        prior = clock.run("network", prior_source, frame.image)
         # Photometric-only: the uniform distribution, with the network's normals for the regulariser.
         photometric_prior = fj.Prior(fj.uniform_prior(config).probabilities, prior.normals, prior.boundaries)
         constant = prior_source.constant(prior)
         image, pose = frame.image, frame.world_from_camera
+        warp = "warping" if previous is not None else "photometric"
         self.states = {
             "network": fj.init_keyframe(image, pose, prior, config),
-            "photometric": fj.init_keyframe(
+            "photometric": clock.run(
+                warp,
+                fj.init_keyframe,
                 image,
                 pose,
                 photometric_prior,
@@ -105,8 +144,15 @@ class _Keyframe:
                 previous=previous and previous.states["photometric"],
                 intrinsics=k,
             ),
-            "fused": fj.init_keyframe(
-                image, pose, prior, config, previous=previous and previous.states["fused"], intrinsics=k
+            "fused": clock.run(
+                warp,
+                fj.init_keyframe,
+                image,
+                pose,
+                prior,
+                config,
+                previous=previous and previous.states["fused"],
+                intrinsics=k,
             ),
             "fused_nowarp": fj.init_keyframe(image, pose, prior, config),
         }
@@ -119,25 +165,38 @@ class _Keyframe:
 
     def add(self, frame: Frame):
         for name in PHOTOMETRIC_VOLUMES:
-            self.states[name] = fj.add_frame(
-                self.states[name], frame.image, frame.world_from_camera, frame.intrinsics, self.config
+            self.states[name] = self.clock.run(
+                "photometric",
+                fj.add_frame,
+                self.states[name],
+                frame.image,
+                frame.world_from_camera,
+                frame.intrinsics,
+                self.config,
             )
 
     def finish(self, pixels: np.ndarray) -> KeyframeResult:
         gt = self.frame.depth
-        metrics, sums, depths, cache = {}, {}, {}, {}
+        metrics, sums, depths, solves, cache = {}, {}, {}, {}, {}
         for key, (volume, regulariser, init, solver) in VARIANTS.items():
             if volume not in self.states:
                 continue
             spec = (volume, regulariser, init, solver)
             if spec not in cache:
-                e = fj.extract(
-                    self.states[volume], self.frame.intrinsics, self.config, regulariser, init, solver
+                e = self.clock.run(
+                    "extraction",
+                    fj.extract,
+                    self.states[volume],
+                    self.frame.intrinsics,
+                    self.config,
+                    regulariser,
+                    init,
+                    solver,
                 )
-                cache[spec] = np.asarray(e.depth)
-            depths[key] = cache[spec]
-            metrics[key] = depth_metrics(cache[spec], gt)
-            sums[key] = error_sums(cache[spec], gt)
+                cache[spec] = (np.asarray(e.depth), {"steps": int(e.steps), "converged": bool(e.converged)})
+            depths[key], solves[key] = cache[spec]
+            metrics[key] = depth_metrics(depths[key], gt)
+            sums[key] = error_sums(depths[key], gt)
         for name in ("network", "photometric", "fused"):
             depths[("argmax", name)] = np.asarray(
                 fj.argmax_depth(self.states[name].probabilities, self.config)
@@ -149,6 +208,7 @@ class _Keyframe:
             self.frames_fused,
             metrics,
             sums,
+            solves,
             self.frame.image,
             gt,
             depths,
@@ -181,24 +241,33 @@ def evaluate_sequence(
     A keyframe that fused no reference frame (the last frame of a sequence) is not scored.
     """
     start = time.perf_counter()
+    clock = _Stopwatch()
     results: list[KeyframeResult] = []
     current: _Keyframe | None = None
     pixels = None
     for i, frame in enumerate(tqdm(frames, desc="frames", unit="frame", disable=not progress)):
         if current is not None and current.frames_fused >= 1:
-            fraction = fj.inlier_fraction(
-                current.states["fused"], frame.image, frame.world_from_camera, frame.intrinsics, config
+            fraction = clock.run(
+                "photometric",
+                fj.inlier_fraction,
+                current.states["fused"],
+                frame.image,
+                frame.world_from_camera,
+                frame.intrinsics,
+                config,
             )
             if fj.needs_new_keyframe(fraction, config):
                 results.append(current.finish(pixels))
-                current = _Keyframe(i, frame, prior_source, config, previous=current)
+                current = _Keyframe(i, frame, prior_source, config, previous=current, clock=clock)
                 pixels = probe_pixels(frame.depth)
                 continue
         if current is None:
-            current = _Keyframe(i, frame, prior_source, config, previous=None)
+            current = _Keyframe(i, frame, prior_source, config, previous=None, clock=clock)
             pixels = probe_pixels(frame.depth)
             continue
         current.add(frame)
     if current is not None and current.frames_fused >= 1:
         results.append(current.finish(pixels))
-    return EvaluationResult(results, len(frames), time.perf_counter() - start, prior_source.name)
+    return EvaluationResult(
+        results, len(frames), time.perf_counter() - start, prior_source.name, stage_times_s=clock.times
+    )

@@ -5,7 +5,7 @@ in ``fusion_jax.network``, the evaluation and training CLIs in ``eval`` and ``tr
 """
 
 from ._bins import bin_depths, bin_edges, depth_to_bin
-from ._camera import Intrinsics, backproject, pose_from_matrix, relative_pose
+from ._camera import Intrinsics, as_pose, backproject, relative_pose
 from ._config import FusionConfig
 from ._extraction import (
     Extraction,
@@ -21,7 +21,6 @@ from ._kde import kde_log_pdf, kde_neg_log_pdf_curvature, kde_pdf
 from ._mapper import (
     KeyframeState,
     add_frame,
-    as_pose,
     extract,
     init_keyframe,
     inlier_fraction,
@@ -93,7 +92,6 @@ __all__ = [
     "photometric_cost_volume",
     "photometric_log_likelihood",
     "photometric_logits",
-    "pose_from_matrix",
     "relative_pose",
     "solve_stencil",
     "tv_cost",

@@ -7,12 +7,12 @@ geometric midpoint sqrt(e_k e_{k+1}), i.e. the midpoint in log-depth.
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._config import FusionConfig
 
 
-def bin_edges(config: FusionConfig) -> Float[Array, " K+1"]:
+def bin_edges(config: FusionConfig) -> Float[Array, " edges"]:
     """The K + 1 bin edges in metres, log-uniform from min_depth to max_depth."""
     t = jnp.linspace(0.0, 1.0, config.num_bins + 1)
     return jnp.exp(jnp.log(config.min_depth) + t * (jnp.log(config.max_depth) - jnp.log(config.min_depth)))
@@ -24,7 +24,7 @@ def bin_depths(config: FusionConfig) -> Float[Array, " K"]:
     return jnp.exp(0.5 * (e[:-1] + e[1:]))
 
 
-def depth_to_bin(depth: Float[Array, "*shape"], config: FusionConfig) -> Int[Array, "*shape"]:
+def depth_to_bin(depth: Float[ArrayLike, "*shape"], config: FusionConfig) -> Int[Array, "*shape"]:
     """Index of the bin holding each depth, clipped to [0, K-1] (depths outside the range go to the ends)."""
     depth = jnp.asarray(depth)
     safe = jnp.where(depth > 0, depth, config.min_depth)

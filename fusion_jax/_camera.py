@@ -10,9 +10,10 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 import jaxlie
-from jaxtyping import Array, Float
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
 
-from ._checks import check_array
+from ._checks import check_array, check_rigid, check_unit_quaternion, is_concrete
 
 
 class Intrinsics(eqx.Module):
@@ -28,6 +29,10 @@ class Intrinsics(eqx.Module):
         for name, v in zip(("fx", "fy", "cx", "cy"), vals, strict=True):
             if v.shape != ():
                 raise ValueError(f"Intrinsics.{name} must be a scalar, got shape {v.shape}")
+            if is_concrete(v) and not bool(jnp.isfinite(v)):
+                raise ValueError(f"Intrinsics.{name} must be finite, got {float(v)}")
+            if name in ("fx", "fy") and is_concrete(v) and not float(v) > 0:
+                raise ValueError(f"Intrinsics.{name} must be > 0, got {float(v)}")
         self.fx, self.fy, self.cx, self.cy = vals
 
     def matrix(self) -> Float[Array, "3 3"]:
@@ -53,7 +58,7 @@ class Intrinsics(eqx.Module):
         return jnp.stack([(u - self.cx) / self.fx, (v - self.cy) / self.fy, jnp.ones_like(u)], axis=-1)
 
     def project(
-        self, points: Float[Array, "*shape 3"]
+        self, points: Float[ArrayLike, "*shape 3"]
     ) -> tuple[Float[Array, "*shape 2"], Float[Array, "*shape"]]:
         """Pixel coordinates (u, v) and depth z of camera-frame points; z <= 0 gives garbage uv (mask it)."""
         z = points[..., 2]
@@ -63,15 +68,27 @@ class Intrinsics(eqx.Module):
         return jnp.stack([u, v], axis=-1), z
 
 
-def backproject(depth: Float[Array, "H W"], intrinsics: Intrinsics) -> Float[Array, "H W 3"]:
+def backproject(depth: Float[ArrayLike, "H W"], intrinsics: Intrinsics) -> Float[Array, "H W 3"]:
     """Camera-frame 3D points X = d K^-1 [u, v, 1]."""
     depth = check_array(depth, "depth", ndim=2)
     return depth[..., None] * intrinsics.rays(*depth.shape)
 
 
-def pose_from_matrix(matrix: Float[Array, "4 4"], name: str = "pose") -> jaxlie.SE3:
-    """A ``jaxlie.SE3`` from a 4x4 homogeneous matrix, checking shape and finiteness."""
-    m = check_array(matrix, name, shape=(4, 4), finite=True)
+def as_pose(pose, name: str = "pose") -> jaxlie.SE3:
+    """A camera-to-world ``jaxlie.SE3`` from an SE3 or a (4, 4) homogeneous matrix.
+
+    Concrete values are checked: finite, a rigid transform (R^T R = I, det R = 1, last row 0 0 0 1) or a
+    unit quaternion; one ``ValueError`` naming ``name`` otherwise. Traced values pass unchecked.
+    """
+    if isinstance(pose, jaxlie.SE3):
+        wxyz_xyz = check_array(pose.wxyz_xyz, f"{name}.wxyz_xyz", shape=(7,))
+        if is_concrete(wxyz_xyz):
+            check_unit_quaternion(np.asarray(wxyz_xyz)[:4], f"{name} (rotation)")
+            check_array(wxyz_xyz, f"{name}.wxyz_xyz", finite=True)
+        return pose
+    m = check_array(pose, name, shape=(4, 4))
+    if is_concrete(m):
+        check_rigid(np.asarray(m), name)
     return jaxlie.SE3.from_matrix(m)
 
 

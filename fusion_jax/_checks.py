@@ -1,7 +1,9 @@
 """Argument checks with one clear error: the argument's name, the shape or dtype it got and what it needs.
 
-They run at trace time (shapes and dtypes are static); the finiteness check needs concrete values and is
-skipped for tracers, so checked functions stay jit- and grad-friendly.
+They run at trace time (shapes and dtypes are static); the value checks (finite, rigid, positive) need
+concrete values and are skipped for tracers, so checked functions stay jit-, grad- and vmap-friendly:
+called eagerly (the usual entry), a bad value is one ``ValueError`` naming the argument; under a
+transformation the core's numerics keep volumes free of NaN (see ``normalise_image`` and ``fuse``).
 """
 
 from __future__ import annotations
@@ -45,3 +47,50 @@ def check_array(
         if not bool(np.all(np.isfinite(np.asarray(arr)))):
             raise ValueError(f"{name}: contains non-finite values (NaN or inf)")
     return arr
+
+
+def is_concrete(x) -> bool:
+    """True when every leaf of ``x`` holds a value (no tracer): value checks can run."""
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(x))
+
+
+# Tolerances for "rigid": a float32 rotation is orthonormal to ~1e-6; 1e-3 admits poses written with
+# 4-6 decimals (TUM files) and refuses anything with a scale or shear (a 0.1 % scale error is 1e-3).
+RIGID_ATOL = 1e-3
+
+
+def check_rigid(matrix: np.ndarray, name: str) -> None:
+    """A 4x4 rigid transform: R^T R = I and det R = 1 (to RIGID_ATOL), last row 0 0 0 1, finite."""
+    m = np.asarray(matrix, dtype=np.float64)
+    if not np.all(np.isfinite(m)):
+        raise ValueError(f"{name}: contains non-finite values (NaN or inf)")
+    r = m[:3, :3]
+    if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
+        raise ValueError(f"{name}: last row must be 0 0 0 1, got {np.array2string(m[3], precision=4)}")
+    err = float(np.max(np.abs(r.T @ r - np.eye(3))))
+    det = float(np.linalg.det(r))
+    if err > RIGID_ATOL or abs(det - 1.0) > RIGID_ATOL:
+        raise ValueError(
+            f"{name}: not a rigid transform (max |R^T R - I| = {err:.3g}, det R = {det:.4g}; need a "
+            "rotation: orthonormal with det 1)"
+        )
+
+
+def check_unit_quaternion(q: np.ndarray, name: str, atol: float = RIGID_ATOL) -> None:
+    """A quaternion of norm 1 (to ``atol``): one far from it is not a rotation, normalising it would
+    turn noise into a rotation (a norm-1e-8 quaternion becomes an arbitrary, often 180-degree, turn)."""
+    q = np.asarray(q, dtype=np.float64)
+    if not np.all(np.isfinite(q)):
+        raise ValueError(f"{name}: contains non-finite values (NaN or inf)")
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > atol:
+        raise ValueError(f"{name}: quaternion norm is {norm:.6g}, need 1 (within {atol:g})")
+
+
+def check_weight(value, name: str, *, positive: bool = False) -> None:
+    """A finite number >= 0 (> 0 with ``positive``); bools are not weights."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"{name}: must be a number, got {value!r}")
+    ok = np.isfinite(value) and (value > 0 if positive else value >= 0)
+    if not ok:
+        raise ValueError(f"{name}: must be finite and {'> 0' if positive else '>= 0'}, got {value!r}")

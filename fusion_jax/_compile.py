@@ -29,11 +29,26 @@ def _compiler_options() -> dict[str, str] | None:
     return _NO_YNN_FUSIONS
 
 
+def _inside_a_transformation(args, kwargs) -> bool:
+    """Whether a JAX trace (an outer ``jit``, ``grad``, ``vmap``) is active, whatever the arguments are.
+
+    Looking only at our own arguments is not enough: a user's ``jax.jit(lambda x: extract(state, ...))``
+    may pass nothing but closed-over constants. JAX has no public "is a trace active" query; its own
+    ``trace_state_clean`` (stable since jax 0.4.36) answers it, and the tracer test is the fallback.
+    """
+    try:
+        from jax._src import core as _core
+
+        return not _core.trace_state_clean()
+    except (ImportError, AttributeError):  # a JAX without it: fall back on the arguments
+        return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((args, kwargs)))
+
+
 def jit(fun):
     """``eqx.filter_jit(fun)``, compiled with the options above (chosen at the first call).
 
     JAX takes compiler options only for a top-level compilation: called inside another transformation
-    (``jax.grad``, an outer ``jax.jit``), the function compiles as a plain ``filter_jit``.
+    (``jax.grad``, an outer ``jax.jit``, ``jax.vmap``), the function compiles as a plain ``filter_jit``.
     """
     plain = eqx.filter_jit(fun)
 
@@ -43,7 +58,6 @@ def jit(fun):
 
     @functools.wraps(fun)
     def wrapper(*args, **kwargs):
-        traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((args, kwargs)))
-        return (plain if traced else top_level())(*args, **kwargs)
+        return (plain if _inside_a_transformation(args, kwargs) else top_level())(*args, **kwargs)
 
     return wrapper

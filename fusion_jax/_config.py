@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
+from ._checks import check_weight
+
 
 @dataclasses.dataclass(frozen=True)
 class FusionConfig:
@@ -51,18 +55,41 @@ class FusionConfig:
     keyframe_inlier_fraction: float = 0.6
 
     def __post_init__(self):
+        for name in ("num_bins", "width", "height", "gd_steps", "solver_max_steps", "solver_cg_steps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer):
+                raise ValueError(f"{name} must be an int, got {v!r}")
         if self.num_bins < 2:
             raise ValueError(f"num_bins must be >= 2, got {self.num_bins}")
+        check_weight(self.min_depth, "min_depth", positive=True)
+        check_weight(self.max_depth, "max_depth", positive=True)
         if not (0.0 < self.min_depth < self.max_depth):
             raise ValueError(
                 f"need 0 < min_depth < max_depth, got min_depth={self.min_depth}, max_depth={self.max_depth}"
             )
         if self.width < 2 or self.height < 2:
             raise ValueError(f"resolution must be at least 2x2, got {self.width}x{self.height}")
-        for name in ("photometric_temperature", "kde_sigma", "gd_step_size", "gd_step_size_tv"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if not 0.0 < self.unknown_occupancy < 1.0:
+        for name in (
+            "photometric_temperature",
+            "probability_floor",
+            "kde_sigma",
+            "gd_step_size",
+            "gd_step_size_tv",
+            "solver_rtol",
+            "solver_atol",
+        ):
+            check_weight(getattr(self, name), name, positive=True)
+        for name in ("lambda_normal", "lambda_tv", "inlier_ssd"):
+            check_weight(getattr(self, name), name)
+        for name in ("gd_steps", "solver_max_steps", "solver_cg_steps", "solver_polish_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("boundary_threshold", "keyframe_inlier_fraction"):
+            check_weight(getattr(self, name), name)
+            if getattr(self, name) > 1:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        check_weight(self.unknown_occupancy, "unknown_occupancy", positive=True)
+        if not self.unknown_occupancy < 1.0:
             raise ValueError(f"unknown_occupancy must be in (0, 1), got {self.unknown_occupancy}")
 
     @property

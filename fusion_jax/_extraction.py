@@ -37,16 +37,17 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._bins import bin_depths
 from ._camera import Intrinsics
+from ._checks import check_array
 from ._config import FusionConfig
 from ._fusion import safe_log
 from ._kde import kde_log_pdf_from_log
 from ._newton import AbstractCoupling, StencilNewton
 from ._regularisers import normal_cost, normal_cost_hessian, tv_cost, tv_cost_majoriser
-from ._stencil import Stencil
+from ._stencil import Multigrid, MultigridCG, Stencil
 
 Regulariser = Literal["none", "tv", "normals"]
 Init = Literal["argmax", "expected"]
@@ -72,19 +73,19 @@ class Extraction(eqx.Module):
     converged: Bool[Array, ""]
 
 
-def argmax_depth(probabilities: Float[Array, "H W K"], config: FusionConfig) -> Float[Array, "H W"]:
+def argmax_depth(probabilities: Float[ArrayLike, "H W K"], config: FusionConfig) -> Float[Array, "H W"]:
     """The depth of each ray's most probable bin."""
     return bin_depths(config)[jnp.argmax(probabilities, axis=-1)]
 
 
-def expected_depth(probabilities: Float[Array, "H W K"], config: FusionConfig) -> Float[Array, "H W"]:
+def expected_depth(probabilities: Float[ArrayLike, "H W K"], config: FusionConfig) -> Float[Array, "H W"]:
     """E[d] = sum_k p_k d_k (the paper's initialisation for the photometric-only volume)."""
     p = probabilities / jnp.sum(probabilities, axis=-1, keepdims=True)
     return jnp.sum(p * bin_depths(config), axis=-1)
 
 
 def initial_depth(
-    probabilities: Float[Array, "H W K"], config: FusionConfig, init: Init
+    probabilities: Float[ArrayLike, "H W K"], config: FusionConfig, init: Init
 ) -> Float[Array, "H W"]:
     """The optimiser's starting point: ``argmax_depth`` or ``expected_depth``."""
     if init == "argmax":
@@ -100,11 +101,11 @@ def _check_choice(value, name, choices):
 
 
 def extraction_cost(
-    depth: Float[Array, "H W"],
-    log_probabilities: Float[Array, "H W K"],
-    normals: Float[Array, "H W 3"],
-    boundaries: Float[Array, "H W"],
-    rays: Float[Array, "H W 3"],
+    depth: Float[ArrayLike, "H W"],
+    log_probabilities: Float[ArrayLike, "H W K"],
+    normals: Float[ArrayLike, "H W 3"],
+    boundaries: Float[ArrayLike, "H W"],
+    rays: Float[ArrayLike, "H W 3"],
     config: FusionConfig,
     regulariser: Regulariser,
 ) -> Float[Array, ""]:
@@ -118,10 +119,10 @@ def extraction_cost(
 
 
 def preconditioner(
-    depth0: Float[Array, "H W"],
-    normals: Float[Array, "H W 3"],
-    boundaries: Float[Array, "H W"],
-    rays: Float[Array, "H W 3"],
+    depth0: Float[ArrayLike, "H W"],
+    normals: Float[ArrayLike, "H W 3"],
+    boundaries: Float[ArrayLike, "H W"],
+    rays: Float[ArrayLike, "H W 3"],
     config: FusionConfig,
     regulariser: Regulariser,
 ) -> Float[Array, "H W"]:
@@ -142,14 +143,14 @@ class RegulariserCoupling(AbstractCoupling):
     regulariser: Regulariser = eqx.field(static=True)
     config: FusionConfig = eqx.field(static=True)
 
-    def gradient(self, depth: Float[Array, "H W"]) -> Float[Array, "H W"]:
+    def gradient(self, depth: Float[ArrayLike, "H W"]) -> Float[Array, "H W"]:
         if self.regulariser == "normals":
             return self.config.lambda_normal * self.normal_hessian.mv(depth)  # c_n = d^T H d / 2
         if self.regulariser == "tv":
             return self.config.lambda_tv * jax.grad(tv_cost)(depth)
         return jnp.zeros_like(depth)
 
-    def hessian(self, depth: Float[Array, "H W"]) -> Stencil | None:
+    def hessian(self, depth: Float[ArrayLike, "H W"]) -> Stencil | None:
         if self.regulariser == "normals":
             lam, h = self.config.lambda_normal, self.normal_hessian
         elif self.regulariser == "tv":
@@ -157,6 +158,29 @@ class RegulariserCoupling(AbstractCoupling):
         else:
             return None
         return Stencil(lam * h.centre, lam * h.right, lam * h.down)
+
+
+def implicit_adjoint(
+    coupling_hessian: Stencil | None,
+    shape: tuple[int, int],
+    config: FusionConfig,
+    scale: Float[ArrayLike, "H W"] | None = None,
+) -> optx.ImplicitAdjoint:
+    """optimistix's implicit adjoint with a multigrid-preconditioned CG (``MultigridCG``).
+
+    The preconditioner models the Hessian of c in the solver's variables: the regulariser's stencil
+    (lambda included) plus 1 / sigma^2, the KDE term's largest curvature, on the diagonal; with
+    ``scale`` (variables u with d = d_0 + scale * u) it is S H S.
+    """
+    h, w = shape
+    diag = jnp.full(shape, 1.0 / config.kde_sigma**2, jnp.float32)
+    if coupling_hessian is None:
+        model = Stencil(diag, jnp.zeros((h, w - 1), jnp.float32), jnp.zeros((h - 1, w), jnp.float32))
+    else:
+        model = Stencil(diag + coupling_hessian.centre, coupling_hessian.right, coupling_hessian.down)
+    if scale is not None:
+        model = model.scaled(scale)
+    return optx.ImplicitAdjoint(linear_solver=MultigridCG(Multigrid(jax.lax.stop_gradient(model))))
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
@@ -173,9 +197,9 @@ def _with_known_value_jvp(fn, primals, tangents):
 
 
 def extract_depth(
-    probabilities: Float[Array, "H W K"],
-    normals: Float[Array, "H W 3"],
-    boundaries: Float[Array, "H W"],
+    probabilities: Float[ArrayLike, "H W K"],
+    normals: Float[ArrayLike, "H W 3"],
+    boundaries: Float[ArrayLike, "H W"],
     intrinsics: Intrinsics,
     config: FusionConfig,
     *,
@@ -187,16 +211,23 @@ def extract_depth(
     _check_choice(regulariser, "regulariser", REGULARISERS)
     _check_choice(init, "init", INITS)
     _check_choice(solver, "solver", SOLVERS)
-    h, w, _ = probabilities.shape
+    h, w = config.shape
+    probabilities = check_array(probabilities, "probabilities", shape=(h, w, config.num_bins), finite=True)
+    normals = check_array(normals, "normals", shape=(h, w, 3), finite=True)
+    boundaries = check_array(boundaries, "boundaries", shape=(h, w), finite=True)
     rays = intrinsics.rays(h, w)
     log_p = safe_log(probabilities, config)
-    # The start point is a discrete choice (argmax) or a weighted mean: no useful gradient through it.
-    d0 = jax.lax.stop_gradient(initial_depth(probabilities, config, init))
+    # The start point: argmax is piecewise constant (zero derivative); the expected depth is smooth, and
+    # "none" and the unrolled "gd" differentiate through it. The implicit adjoints of "newton" and
+    # "lbfgs" differentiate the optimum, which does not depend on where the solve started.
+    d0_differentiable = initial_depth(probabilities, config, init)
+    d0 = jax.lax.stop_gradient(d0_differentiable)
 
     def cost(depth):
         return extraction_cost(depth, log_p, normals, boundaries, rays, config, regulariser)
 
     if solver == "none":
+        d0 = d0_differentiable
         return Extraction(d0, cost(d0), jnp.asarray(0, jnp.int32), jnp.asarray(True))
 
     if solver == "newton":
@@ -216,7 +247,7 @@ def extract_depth(
             args=(log_p, normals, boundaries, rays),
             max_steps=config.solver_max_steps,
             throw=False,
-            adjoint=optx.ImplicitAdjoint(linear_solver=lx.CG(rtol=1e-6, atol=1e-6, max_steps=1000)),
+            adjoint=implicit_adjoint(coupling.hessian(d0), (h, w), config),
             tags=frozenset({lx.symmetric_tag, lx.positive_semidefinite_tag}),
         )
         depth = jnp.clip(sol.value, config.min_depth, config.max_depth)
@@ -243,16 +274,27 @@ def extract_depth(
 
         def step(_, carry):
             d, _ = carry
-            delta = eta * grad(d) / diag
+            # TV's curvature moves with d (1 / |grad d| where the map is flat): its Jacobi scale is
+            # re-read every step, or the unrolled derivative of the iteration blows up where d flattens.
+            scale = (
+                preconditioner(d, normals, boundaries, rays, config, regulariser)
+                if regulariser == "tv"
+                else diag
+            )
+            delta = eta * grad(d) / scale
             return d - delta, delta
 
-        d_end, last = jax.lax.fori_loop(0, config.gd_steps, step, (d0, jnp.zeros_like(d0)))
+        d_end, last = jax.lax.fori_loop(0, config.gd_steps, step, (d0_differentiable, jnp.zeros_like(d0)))
         depth = jnp.clip(d_end, config.min_depth, config.max_depth)
         small = jnp.abs(last) <= config.solver_atol + config.solver_rtol * jnp.abs(d_end)
         converged = jnp.all(small) & (config.gd_steps > 0)
         return Extraction(depth, cost(depth), jnp.asarray(config.gd_steps, jnp.int32), converged)
 
     scale = jax.lax.rsqrt(diag)
+    normal_hessian = (
+        normal_cost_hessian(normals, boundaries, rays, config) if regulariser == "normals" else None
+    )
+    coupling = RegulariserCoupling(jax.lax.stop_gradient(normal_hessian), regulariser, config)
     shapes = pyramid_shapes(h, w)
     weights = level_weights(len(shapes), jnp.mean((1.0 / config.kde_sigma**2) / diag))
 
@@ -288,7 +330,7 @@ def extract_depth(
         args=(log_p, normals, boundaries, rays, scale),
         max_steps=config.solver_polish_steps,
         throw=False,
-        adjoint=optx.ImplicitAdjoint(linear_solver=lx.CG(rtol=1e-6, atol=1e-6, max_steps=1000)),
+        adjoint=implicit_adjoint(coupling.hessian(d0), (h, w), config, scale),
         tags=frozenset({lx.symmetric_tag, lx.positive_semidefinite_tag}),
     )
     # Depths outside the bin range have no support in the volume (only Gaussian tails): clip them.
@@ -306,7 +348,7 @@ def pyramid_shapes(height: int, width: int, coarsest: int = 3) -> list[tuple[int
     return shapes
 
 
-def level_weights(num_levels: int, unary_fraction: Float[Array, ""]) -> list[Float[Array, ""]]:
+def level_weights(num_levels: int, unary_fraction: Float[ArrayLike, ""]) -> list[Float[Array, ""]]:
     """c_l = (1 + (4^l - 1) u)^-1/2: keeps every level's curvature near 1.
 
     A level-l variable moves ~4^l pixels: the pairwise (Laplacian-like) curvature of such a smooth bump

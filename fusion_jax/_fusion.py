@@ -8,25 +8,32 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ._config import FusionConfig
 
 
-def safe_log(probabilities: Float[Array, "*shape"], config: FusionConfig) -> Float[Array, "*shape"]:
+def safe_log(probabilities: Float[ArrayLike, "*shape"], config: FusionConfig) -> Float[Array, "*shape"]:
     """log(max(p, floor)): the log of a probability that can never be -inf."""
     return jnp.log(jnp.maximum(probabilities, config.probability_floor))
 
 
 def fuse_log_likelihood(
-    probabilities: Float[Array, "H W K"], log_likelihood: Float[Array, "H W K"], config: FusionConfig
+    probabilities: Float[ArrayLike, "H W K"], log_likelihood: Float[ArrayLike, "H W K"], config: FusionConfig
 ) -> Float[Array, "H W K"]:
-    """softmax_k(log p_k + log l_k): multiply a (log) likelihood into a volume and renormalise."""
+    """softmax_k(log p_k + log l_k): multiply a (log) likelihood into a volume and renormalise.
+
+    A NaN log-likelihood (from a NaN pose or intrinsics under a transformation, where the eager checks
+    cannot run) counts as no information (0) and infinities are clipped, so the volume stays a
+    distribution."""
+    log_likelihood = jnp.where(jnp.isnan(log_likelihood), 0.0, jnp.clip(log_likelihood, -1e30, 1e30))
     return jax.nn.softmax(safe_log(probabilities, config) + log_likelihood, axis=-1)
 
 
 def fuse(
-    probabilities_a: Float[Array, "H W K"], probabilities_b: Float[Array, "H W K"], config: FusionConfig
+    probabilities_a: Float[ArrayLike, "H W K"],
+    probabilities_b: Float[ArrayLike, "H W K"],
+    config: FusionConfig,
 ) -> Float[Array, "H W K"]:
     """p proportional to p_a p_b per ray (commutative; a uniform operand changes nothing)."""
     return fuse_log_likelihood(probabilities_a, safe_log(probabilities_b, config), config)

@@ -3,23 +3,31 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 
-def normalise_image(image: Float[Array, "H W C"]) -> Float[Array, "H W C"]:
-    """(I - mean) / std over the whole image (all channels), as DTAM-style costs need; std floored at 1e-6."""
-    mean = jnp.mean(image)
-    std = jnp.std(image)
-    return (image - mean) / jnp.maximum(std, 1e-6)
+def normalise_image(image: Float[ArrayLike, "H W C"]) -> Float[Array, "H W C"]:
+    """(I - mean) / std over the whole image (all channels), as DTAM-style costs need; std floored at 1e-6.
+
+    Non-finite values (a dead pixel, a NaN passed under ``jit`` where the eager check cannot run) are
+    left out of the mean and std and normalised to 0, the image mean: one bad pixel cannot spread NaN
+    through the cost volume.
+    """
+    finite = jnp.isfinite(image)
+    x = jnp.where(finite, image, 0.0)
+    n = jnp.maximum(jnp.sum(finite), 1)
+    mean = jnp.sum(x) / n
+    var = jnp.sum(jnp.where(finite, (x - mean) ** 2, 0.0)) / n
+    return jnp.where(finite, (x - mean) / jnp.maximum(jnp.sqrt(var), 1e-6), 0.0)
 
 
 class BilinearTaps:
     """Where and how to interpolate: the flat index of the top-left tap, the fractions, the validity."""
 
-    def __init__(self, index: Int[Array, "*shape"], fu, fv, valid: Bool[Array, "*shape"], width: int):
+    def __init__(self, index: Int[ArrayLike, "*shape"], fu, fv, valid: Bool[ArrayLike, "*shape"], width: int):
         self.index, self.fu, self.fv, self.valid, self.width = index, fu, fv, valid, width
 
-    def sample(self, plane: Float[Array, "H W"]) -> Float[Array, "*shape"]:
+    def sample(self, plane: Float[ArrayLike, "H W"]) -> Float[Array, "*shape"]:
         """Interpolate one channel. Single-element gathers: on XLA:CPU a gather of (C,)-rows is several
         times slower than C scalar gathers, so channels are sampled one plane at a time."""
         flat = plane.reshape(-1)
@@ -30,7 +38,7 @@ class BilinearTaps:
 
 
 def bilinear_taps(
-    u: Float[Array, "*shape"], v: Float[Array, "*shape"], height: int, width: int
+    u: Float[ArrayLike, "*shape"], v: Float[ArrayLike, "*shape"], height: int, width: int
 ) -> BilinearTaps:
     """Bilinear taps at continuous pixel coordinates (u right, v down; pixel centres at integers).
 
@@ -49,7 +57,7 @@ def bilinear_taps(
 
 
 def bilinear_sample(
-    image: Float[Array, "H W C"], uv: Float[Array, "*shape 2"]
+    image: Float[ArrayLike, "H W C"], uv: Float[ArrayLike, "*shape 2"]
 ) -> tuple[Float[Array, "*shape C"], Bool[Array, "*shape"]]:
     """Bilinear lookup of ``image`` at ``uv`` (see ``bilinear_taps``); returns values and validity."""
     h, w = image.shape[:2]
@@ -58,7 +66,7 @@ def bilinear_sample(
     return values, taps.valid
 
 
-def box_sum_3x3(x: Float[Array, "H W *rest"]) -> Float[Array, "H W *rest"]:
+def box_sum_3x3(x: Float[ArrayLike, "H W *rest"]) -> Float[Array, "H W *rest"]:
     """Sum over each pixel's 3x3 neighbourhood (zero padding), over the first two axes."""
     h, w = x.shape[:2]
     xp = jnp.pad(x, [(1, 1), (1, 1)] + [(0, 0)] * (x.ndim - 2))

@@ -15,7 +15,7 @@ import functools
 import jax
 import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ._bins import bin_depths
 from ._config import FusionConfig
@@ -58,7 +58,7 @@ _log_kernel_sum.defjvp(_log_kernel_sum_jvp, symbolic_zeros=True)
 
 
 def kde_neg_log_pdf_curvature(
-    log_probabilities: Float[Array, "*pixels K"], depth: Float[Array, "*pixels"], config: FusionConfig
+    log_probabilities: Float[ArrayLike, "*pixels K"], depth: Float[ArrayLike, "*pixels"], config: FusionConfig
 ) -> Float[Array, "*pixels"]:
     """d^2/dd^2 of -log f_i at d_i: (1 - Var_w[z]) / sigma^2, w_k the kernel weights (a softmax).
 
@@ -71,7 +71,7 @@ def kde_neg_log_pdf_curvature(
 
 
 def kde_log_pdf_from_log(
-    log_probabilities: Float[Array, "*pixels K"], depth: Float[Array, "*pixels"], config: FusionConfig
+    log_probabilities: Float[ArrayLike, "*pixels K"], depth: Float[ArrayLike, "*pixels"], config: FusionConfig
 ) -> Float[Array, "*pixels"]:
     """log f_i(d_i) from precomputed log p (so an optimiser takes the log once, not every step)."""
     return _log_kernel_sum(log_probabilities, depth, config) - jnp.log(
@@ -80,14 +80,14 @@ def kde_log_pdf_from_log(
 
 
 def kde_log_pdf(
-    probabilities: Float[Array, "*pixels K"], depth: Float[Array, "*pixels"], config: FusionConfig
+    probabilities: Float[ArrayLike, "*pixels K"], depth: Float[ArrayLike, "*pixels"], config: FusionConfig
 ) -> Float[Array, "*pixels"]:
     """log f_i(d_i), the log of the smoothed density of each pixel's depth at ``depth``."""
     return kde_log_pdf_from_log(safe_log(probabilities, config), depth, config)
 
 
 def kde_pdf(
-    probabilities: Float[Array, "*pixels K"], depth: Float[Array, "*pixels"], config: FusionConfig
+    probabilities: Float[ArrayLike, "*pixels K"], depth: Float[ArrayLike, "*pixels"], config: FusionConfig
 ) -> Float[Array, "*pixels"]:
     """f_i(d_i) = sum_k p_ik N(d_i; d_k, sigma)."""
     return jnp.exp(kde_log_pdf(probabilities, depth, config))

@@ -15,9 +15,9 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 import jaxlie
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int
 
-from ._camera import Intrinsics, relative_pose
+from ._camera import Intrinsics, as_pose, relative_pose
 from ._checks import check_array
 from ._compile import jit
 from ._config import FusionConfig
@@ -39,23 +39,37 @@ class KeyframeState(eqx.Module):
     frames_fused: Int[Array, ""]
 
 
-def as_pose(pose, name: str = "pose") -> jaxlie.SE3:
-    """Accept a ``jaxlie.SE3`` or a (4, 4) camera-to-world matrix (checked: shape, finite values)."""
-    if isinstance(pose, jaxlie.SE3):
-        check_array(pose.wxyz_xyz, f"{name}.wxyz_xyz", shape=(7,), finite=True)
-        return pose
-    return jaxlie.SE3.from_matrix(check_array(pose, name, shape=(4, 4), finite=True))
-
-
 def _check_image(image, name: str, config: FusionConfig):
-    return check_array(image, name, shape=(config.height, config.width, 3))
+    return check_array(image, name, shape=(config.height, config.width, 3), finite=True)
 
 
 def _check_prior(prior: Prior, config: FusionConfig) -> Prior:
+    if not isinstance(prior, Prior):
+        raise ValueError(f"prior: need a fusion_jax.Prior, got {type(prior).__name__}")
     check_array(
         prior.probabilities, "prior.probabilities", shape=(config.height, config.width, config.num_bins)
     )
     return prior
+
+
+def check_state(state: KeyframeState, config: FusionConfig, name: str = "state") -> KeyframeState:
+    """A KeyframeState whose volume has the config's (H, W, K): one ValueError naming both otherwise."""
+    if not isinstance(state, KeyframeState):
+        raise ValueError(f"{name}: need a fusion_jax.KeyframeState, got {type(state).__name__}")
+    want = (config.height, config.width, config.num_bins)
+    got = tuple(state.probabilities.shape)
+    if got != want:
+        raise ValueError(
+            f"{name}: its volume is {got} (H, W, K) but the config is for {want}: use the config the "
+            "keyframe was made with"
+        )
+    return state
+
+
+def _check_intrinsics(intrinsics, name: str = "intrinsics") -> Intrinsics:
+    if not isinstance(intrinsics, Intrinsics):
+        raise ValueError(f"{name}: need a fusion_jax.Intrinsics, got {type(intrinsics).__name__}")
+    return intrinsics
 
 
 @jit
@@ -69,7 +83,7 @@ def _init_keyframe(image, pose, prior, config, previous, intrinsics):
 
 
 def init_keyframe(
-    image: Float[Array, "H W 3"],
+    image: Float[ArrayLike, "H W 3"],
     world_from_camera,
     prior: Prior,
     config: FusionConfig,
@@ -81,8 +95,11 @@ def init_keyframe(
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
     prior = _check_prior(prior, config)
-    if previous is not None and intrinsics is None:
-        raise ValueError("intrinsics: needed to warp the previous keyframe's volume, got None")
+    if previous is not None:
+        check_state(previous, config, "previous")
+        if intrinsics is None:
+            raise ValueError("intrinsics: needed to warp the previous keyframe's volume, got None")
+        _check_intrinsics(intrinsics)
     return _init_keyframe(image, pose, prior, config, previous, intrinsics)
 
 
@@ -104,12 +121,14 @@ def _add_frame(state, keyframe_normalised, reference_normalised, pose, intrinsic
 
 def add_frame(
     state: KeyframeState,
-    image: Float[Array, "H W 3"],
+    image: Float[ArrayLike, "H W 3"],
     world_from_camera,
     intrinsics: Intrinsics,
     config: FusionConfig,
 ) -> KeyframeState:
     """Fuse one reference frame's photometric likelihood into the keyframe volume."""
+    check_state(state, config)
+    _check_intrinsics(intrinsics)
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
     return _add_frame(state, _normalise(state.image), _normalise(image), pose, intrinsics, config)
@@ -125,7 +144,7 @@ def _inlier_fraction(state, keyframe_normalised, reference_normalised, pose, int
 
 def inlier_fraction(
     state: KeyframeState,
-    image: Float[Array, "H W 3"],
+    image: Float[ArrayLike, "H W 3"],
     world_from_camera,
     intrinsics: Intrinsics,
     config: FusionConfig,
@@ -135,6 +154,8 @@ def inlier_fraction(
     A pixel is an inlier when its current (argmax) depth projects inside the frame, in front of the
     camera, with 3x3 SSD of normalised intensities below ``config.inlier_ssd``.
     """
+    check_state(state, config)
+    _check_intrinsics(intrinsics)
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
     return _inlier_fraction(state, _normalise(state.image), _normalise(image), pose, intrinsics, config)
@@ -146,15 +167,7 @@ def needs_new_keyframe(fraction, config: FusionConfig) -> bool:
 
 
 @jit
-def extract(
-    state: KeyframeState,
-    intrinsics: Intrinsics,
-    config: FusionConfig,
-    regulariser: Regulariser = "normals",
-    init: Init = "argmax",
-    solver: Solver = "newton",
-) -> Extraction:
-    """The keyframe's depth map (see ``extract_depth``), regularised with the prior's normals/boundaries."""
+def _extract(state, intrinsics, config, regulariser, init, solver):
     return extract_depth(
         state.probabilities,
         state.prior.normals,
@@ -167,10 +180,23 @@ def extract(
     )
 
 
+def extract(
+    state: KeyframeState,
+    intrinsics: Intrinsics,
+    config: FusionConfig,
+    regulariser: Regulariser = "normals",
+    init: Init = "argmax",
+    solver: Solver = "newton",
+) -> Extraction:
+    """The keyframe's depth map (see ``extract_depth``), regularised with the prior's normals/boundaries."""
+    check_state(state, config)
+    _check_intrinsics(intrinsics)
+    return _extract(state, intrinsics, config, regulariser, init, solver)
+
+
 __all__ = [
     "KeyframeState",
     "add_frame",
-    "as_pose",
     "extract",
     "inlier_fraction",
     "init_keyframe",

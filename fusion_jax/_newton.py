@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
-from jaxtyping import Array, Float, PyTree, Scalar
+from jaxtyping import Array, ArrayLike, Float, PyTree, Scalar
 
 from ._stencil import Stencil, solve_stencil
 
@@ -42,11 +42,11 @@ class AbstractCoupling(eqx.Module):
     """The coupled part r(y) of the cost: its gradient, and its Hessian (or a PSD model) as a stencil."""
 
     @abc.abstractmethod
-    def gradient(self, y: Float[Array, "H W"]) -> Float[Array, "H W"]:
+    def gradient(self, y: Float[ArrayLike, "H W"]) -> Float[Array, "H W"]:
         """grad r(y)."""
 
     @abc.abstractmethod
-    def hessian(self, y: Float[Array, "H W"]) -> Stencil | None:
+    def hessian(self, y: Float[ArrayLike, "H W"]) -> Stencil | None:
         """H_r(y) as a 5-point stencil; ``None`` when r = 0 (a separable cost: the Newton solve is exact)."""
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import jaxlie
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ._bins import bin_depths
 from ._camera import Intrinsics
@@ -30,14 +30,14 @@ from ._image import bilinear_taps
 from ._photometric import warp_coordinates
 
 
-def distribution_to_occupancy(probabilities: Float[Array, "*pixels K"]) -> Float[Array, "*pixels K"]:
+def distribution_to_occupancy(probabilities: Float[ArrayLike, "*pixels K"]) -> Float[Array, "*pixels K"]:
     """S_k = p_k + 1/2 sum_{j<k} p_j."""
     before = jnp.cumsum(probabilities, axis=-1) - probabilities
     return jnp.clip(probabilities + 0.5 * before, 0.0, 1.0)
 
 
 def occupancy_to_distribution(
-    occupancy: Float[Array, "*pixels K"], config: FusionConfig
+    occupancy: Float[ArrayLike, "*pixels K"], config: FusionConfig
 ) -> Float[Array, "*pixels K"]:
     """p_k proportional to prod_{j<k} (1 - S_j) S_k, in log space and renormalised per ray."""
     log_free = safe_log(1.0 - occupancy, config)
@@ -45,7 +45,7 @@ def occupancy_to_distribution(
     return jax.nn.softmax(log_free_before + safe_log(occupancy, config), axis=-1)
 
 
-def continuous_bin(depth: Float[Array, "*shape"], config: FusionConfig) -> Float[Array, "*shape"]:
+def continuous_bin(depth: Float[ArrayLike, "*shape"], config: FusionConfig) -> Float[Array, "*shape"]:
     """Fractional bin coordinate of a depth: bin k's midpoint maps to k (log-linear)."""
     safe = jnp.maximum(depth, 1e-9)
     t = (jnp.log(safe) - jnp.log(config.min_depth)) / (jnp.log(config.max_depth) - jnp.log(config.min_depth))
@@ -53,7 +53,7 @@ def continuous_bin(depth: Float[Array, "*shape"], config: FusionConfig) -> Float
 
 
 def warp_occupancy(
-    occupancy: Float[Array, "H W K"],
+    occupancy: Float[ArrayLike, "H W K"],
     intrinsics: Intrinsics,
     old_from_new: jaxlie.SE3,
     config: FusionConfig,
@@ -88,7 +88,7 @@ def _trilinear(flat, base, fu, fv, fb, row_stride: int, pixel_stride: int):
 
 
 def warp_distribution(
-    probabilities: Float[Array, "H W K"],
+    probabilities: Float[ArrayLike, "H W K"],
     intrinsics: Intrinsics,
     old_from_new: jaxlie.SE3,
     config: FusionConfig,

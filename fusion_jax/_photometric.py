@@ -22,7 +22,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import jaxlie
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._bins import bin_depths
 from ._camera import Intrinsics
@@ -34,7 +34,7 @@ _NEG = -1e30
 
 
 def warp_coordinates(
-    depth: Float[Array, "H W *D"], intrinsics: Intrinsics, reference_from_keyframe: jaxlie.SE3
+    depth: Float[ArrayLike, "H W *D"], intrinsics: Intrinsics, reference_from_keyframe: jaxlie.SE3
 ) -> tuple[Float[Array, "H W *D"], Float[Array, "H W *D"], Float[Array, "H W *D"]]:
     """(u, v, z): where each keyframe pixel at each of its depth hypotheses lands in the reference image,
     and its depth there (z <= 0: behind the camera, u and v meaningless). ``depth`` is (H, W) or (H, W, D)."""
@@ -52,9 +52,9 @@ def warp_coordinates(
 
 
 def patch_ssd(
-    keyframe_normalised: Float[Array, "H W C"],
-    reference_normalised: Float[Array, "H W C"],
-    depth: Float[Array, "H W *D"],
+    keyframe_normalised: Float[ArrayLike, "H W C"],
+    reference_normalised: Float[ArrayLike, "H W C"],
+    depth: Float[ArrayLike, "H W *D"],
     intrinsics: Intrinsics,
     reference_from_keyframe: jaxlie.SE3,
 ) -> tuple[Float[Array, "H W *D"], Bool[Array, "H W *D"]]:
@@ -75,8 +75,8 @@ def patch_ssd(
 
 
 def photometric_cost_volume(
-    keyframe_image: Float[Array, "H W C"],
-    reference_image: Float[Array, "H W C"],
+    keyframe_image: Float[ArrayLike, "H W C"],
+    reference_image: Float[ArrayLike, "H W C"],
     intrinsics: Intrinsics,
     reference_from_keyframe: jaxlie.SE3,
     config: FusionConfig,
@@ -92,8 +92,8 @@ def photometric_cost_volume(
 
 
 def normalised_cost_volume(
-    keyframe_normalised: Float[Array, "H W C"],
-    reference_normalised: Float[Array, "H W C"],
+    keyframe_normalised: Float[ArrayLike, "H W C"],
+    reference_normalised: Float[ArrayLike, "H W C"],
     intrinsics: Intrinsics,
     reference_from_keyframe: jaxlie.SE3,
     config: FusionConfig,
@@ -110,7 +110,7 @@ def normalised_cost_volume(
 
 
 def photometric_logits(
-    ssd: Float[Array, "H W K"], valid: Bool[Array, "H W K"], config: FusionConfig
+    ssd: Float[ArrayLike, "H W K"], valid: Bool[ArrayLike, "H W K"], config: FusionConfig
 ) -> Float[Array, "H W K"]:
     """-SSD_k / T per bin, with the neutral value (the ray's log-mean likelihood over its valid bins)
     for invalid bins and 0 for rays with no valid bin: the photometric log-likelihood up to a per-ray
@@ -125,7 +125,7 @@ def photometric_logits(
 
 
 def photometric_log_likelihood(
-    ssd: Float[Array, "H W K"], valid: Bool[Array, "H W K"], config: FusionConfig
+    ssd: Float[ArrayLike, "H W K"], valid: Bool[ArrayLike, "H W K"], config: FusionConfig
 ) -> Float[Array, "H W K"]:
     """log p_RF = log softmax_k(-SSD_k / T), with the neutral factor for invalid bins and rays."""
     return jax.nn.log_softmax(photometric_logits(ssd, valid, config), axis=-1)

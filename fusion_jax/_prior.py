@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
-from ._checks import check_array
+from ._checks import check_array, is_concrete
 from ._config import FusionConfig
 
 
@@ -25,11 +25,21 @@ class Prior(eqx.Module):
     boundaries: Float[Array, "H W"]
 
     def __init__(self, probabilities, normals, boundaries):
-        p = check_array(probabilities, "prior.probabilities", ndim=3)
+        p = check_array(probabilities, "prior.probabilities", ndim=3, finite=True)
         h, w, _ = p.shape
+        if is_concrete(p):
+            if bool(jnp.any(p < 0)):
+                raise ValueError("prior.probabilities: has negative values, need probabilities >= 0")
+            sums = jnp.sum(p, axis=-1)
+            if not bool(jnp.all(sums > 0)):
+                y, x = (int(i[0]) for i in jnp.nonzero(sums <= 0))
+                raise ValueError(
+                    f"prior.probabilities: {int(jnp.sum(sums <= 0))} rays sum to 0 (e.g. pixel x={x}, "
+                    f"y={y}); every ray needs some probability"
+                )
         self.probabilities = p
-        self.normals = check_array(normals, "prior.normals", shape=(h, w, 3))
-        self.boundaries = check_array(boundaries, "prior.boundaries", shape=(h, w))
+        self.normals = check_array(normals, "prior.normals", shape=(h, w, 3), finite=True)
+        self.boundaries = check_array(boundaries, "prior.boundaries", shape=(h, w), finite=True)
 
 
 def uniform_prior(config: FusionConfig) -> Prior:
@@ -40,7 +50,7 @@ def uniform_prior(config: FusionConfig) -> Prior:
     return Prior(jnp.full((h, w, k), 1.0 / k, jnp.float32), normals, jnp.zeros((h, w), jnp.float32))
 
 
-def constant_prior(distribution: Float[Array, " K"], config: FusionConfig) -> Prior:
+def constant_prior(distribution: Float[ArrayLike, " K"], config: FusionConfig) -> Prior:
     """The same distribution at every pixel (e.g. the training set's mean histogram), no boundaries."""
     d = check_array(distribution, "distribution", shape=(config.num_bins,))
     d = jnp.clip(d, 0.0, None)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ._config import FusionConfig
 from ._stencil import Stencil, pad_sides
@@ -29,7 +29,7 @@ def _weights(boundaries: Float[Array, "H W"], config: FusionConfig) -> Float[Arr
 
 
 def normal_residuals(
-    depth: Float[Array, "H W"], normals: Float[Array, "H W 3"], rays: Float[Array, "H W 3"]
+    depth: Float[ArrayLike, "H W"], normals: Float[ArrayLike, "H W 3"], rays: Float[ArrayLike, "H W 3"]
 ) -> tuple[Float[Array, "H W-1"], Float[Array, "H-1 W"]]:
     """<n_i, X_i - X_right> and <n_i, X_i - X_down>: linear in the depths."""
     points = depth[..., None] * rays
@@ -39,10 +39,10 @@ def normal_residuals(
 
 
 def normal_cost(
-    depth: Float[Array, "H W"],
-    normals: Float[Array, "H W 3"],
-    boundaries: Float[Array, "H W"],
-    rays: Float[Array, "H W 3"],
+    depth: Float[ArrayLike, "H W"],
+    normals: Float[ArrayLike, "H W 3"],
+    boundaries: Float[ArrayLike, "H W"],
+    rays: Float[ArrayLike, "H W 3"],
     config: FusionConfig,
 ) -> Float[Array, ""]:
     """c_n(d): squared normal-plane residuals to the right and lower neighbours, masked at boundaries."""
@@ -52,9 +52,9 @@ def normal_cost(
 
 
 def normal_cost_hessian(
-    normals: Float[Array, "H W 3"],
-    boundaries: Float[Array, "H W"],
-    rays: Float[Array, "H W 3"],
+    normals: Float[ArrayLike, "H W 3"],
+    boundaries: Float[ArrayLike, "H W"],
+    rays: Float[ArrayLike, "H W 3"],
     config: FusionConfig,
 ) -> Stencil:
     """The Hessian of c_n (constant: c_n is quadratic in d) as a 5-point stencil.
@@ -76,14 +76,14 @@ def normal_cost_hessian(
     return Stencil(centre, -m_right * a[:, :-1] * b_right, -m_down * a[:-1, :] * b_down)
 
 
-def tv_cost(depth: Float[Array, "H W"]) -> Float[Array, ""]:
+def tv_cost(depth: Float[ArrayLike, "H W"]) -> Float[Array, ""]:
     """c_tv(d): Charbonnier total variation to the right and lower neighbours."""
     dx = depth[:, :-1] - depth[:, 1:]
     dy = depth[:-1, :] - depth[1:, :]
     return jnp.sum(jnp.sqrt(dx**2 + TV_EPSILON**2)) + jnp.sum(jnp.sqrt(dy**2 + TV_EPSILON**2))
 
 
-def tv_cost_majoriser(depth: Float[Array, "H W"]) -> Stencil:
+def tv_cost_majoriser(depth: Float[ArrayLike, "H W"]) -> Stencil:
     """Hessian of the half-quadratic (IRLS) majoriser of c_tv at ``depth``, as a 5-point stencil.
 
     sqrt(x^2 + eps^2) <= psi_0 + (x^2 - x_0^2) / (2 psi_0), psi_0 = sqrt(x_0^2 + eps^2): each edge (i, j)

@@ -7,7 +7,7 @@ H_i = -sum_k p_ik log p_ik                                                   (na
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ._bins import bin_depths
 from ._config import FusionConfig
@@ -18,7 +18,7 @@ def _normalised(probabilities: Float[Array, "*shape K"]) -> Float[Array, "*shape
     return p / jnp.maximum(jnp.sum(p, axis=-1, keepdims=True), 1e-30)
 
 
-def depth_std(probabilities: Float[Array, "*shape K"], config: FusionConfig) -> Float[Array, "*shape"]:
+def depth_std(probabilities: Float[ArrayLike, "*shape K"], config: FusionConfig) -> Float[Array, "*shape"]:
     """The standard deviation of depth under each ray's distribution over the bin depths, in metres."""
     p = _normalised(probabilities)
     d = bin_depths(config)
@@ -26,7 +26,7 @@ def depth_std(probabilities: Float[Array, "*shape K"], config: FusionConfig) -> 
     return jnp.sqrt(jnp.sum(p * (d - mean) ** 2, axis=-1))
 
 
-def entropy(probabilities: Float[Array, "*shape K"]) -> Float[Array, "*shape"]:
+def entropy(probabilities: Float[ArrayLike, "*shape K"]) -> Float[Array, "*shape"]:
     """-sum_k p_k log p_k per ray, in nats (0 for a one-hot ray, log K for a uniform one)."""
     p = _normalised(probabilities)
     return -jnp.sum(jnp.where(p > 0, p * jnp.log(jnp.where(p > 0, p, 1.0)), 0.0), axis=-1)

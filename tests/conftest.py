@@ -1,3 +1,4 @@
+import os
 import sys
 from pathlib import Path
 
@@ -5,7 +6,11 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+# The real data: ../shared/data beside the repository, or FUSION_SHARED_DATA (.ci/run sets it when it
+# runs the suite in a fresh clone elsewhere). A fresh user machine has neither: those tests skip.
+SHARED_DATA = Path(
+    os.environ.get("FUSION_SHARED_DATA") or Path(__file__).resolve().parents[1].parent / "shared" / "data"
+)
 
 
 @pytest.fixture

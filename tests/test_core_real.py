@@ -4,7 +4,9 @@ With the ground-truth relative pose, the photometric argmax depth must agree wit
 better than with the identity pose: a lower mean L1-rel, mean |d - d_gt| / d_gt, on textured pixels
 (grey gradient magnitude above 0.02 per pixel, valid sensor depth), at the default 256x192.
 
-The ground truth is read at the image timestamps minus CAMERA_DELAY = 20 ms. At the nominal timestamps
+The ground truth is read at the image timestamps minus CAMERA_DELAY = 20 ms, through the pipeline's own
+option for it: ``load_tum(..., time_offset=CAMERA_DELAY)`` (``--time-offset`` on the command line, TUM
+associate.py's ``--offset``). At the nominal timestamps
 the relative rotation (2.17 deg) is about 0.25 deg (about 1 px at 256x192) larger than the motion the
 images show, as large as the whole depth signal of this pair (3.6 cm, mostly along the optical axis:
 a match moves a median 1.6 px between 0.7x and 1.4x its true depth). With that error the true bin no
@@ -28,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import fusion_jax as fj
-from fusion_jax.data import interpolate_pose, load_tum, read_groundtruth
+from fusion_jax.data import load_tum
 
 CAMERA_DELAY = 0.020  # seconds between a frame's exposure and its timestamp (see the docstring)
 
@@ -36,15 +38,13 @@ CAMERA_DELAY = 0.020  # seconds between a frame's exposure and its timestamp (se
 def test_real_pair_ground_truth_pose_beats_identity(shared_data):
     folder = shared_data / "tum" / "fr1_xyz_two_frames"
     cfg = fj.FusionConfig()
-    kf, ref = load_tum(folder, config=cfg).frames
+    kf, ref = load_tum(folder, config=cfg, time_offset=CAMERA_DELAY).frames
+    kf_nominal, ref_nominal = load_tum(folder, config=cfg).frames
     gt = kf.depth
     gy, gx = np.gradient(kf.image.mean(-1))
     textured = (np.hypot(gx, gy) > 0.02) & (gt > 0.1)
     assert textured.sum() > 10000
-    times, poses = read_groundtruth(folder / "groundtruth.txt")
-    world_from_kf, world_from_ref = (
-        interpolate_pose(times, poses, f.timestamp - CAMERA_DELAY) for f in (kf, ref)
-    )
+    world_from_kf, world_from_ref = kf.world_from_camera, ref.world_from_camera
 
     # The retimed ground truth explains the images better than the nominal one (load_tum's poses).
     kf_n, ref_n = fj.normalise_image(jnp.asarray(kf.image)), fj.normalise_image(jnp.asarray(ref.image))
@@ -56,7 +56,7 @@ def test_real_pair_ground_truth_pose_beats_identity(shared_data):
         return float(np.asarray(ssd)[textured & np.asarray(ok)].mean())
 
     retimed = error_at_sensor_depth(world_from_kf, world_from_ref)
-    nominal = error_at_sensor_depth(kf.world_from_camera, ref.world_from_camera)
+    nominal = error_at_sensor_depth(kf_nominal.world_from_camera, ref_nominal.world_from_camera)
     assert retimed < 0.5 * nominal, (retimed, nominal)
 
     # The check: mean L1-rel of the photometric argmax depth on textured pixels.

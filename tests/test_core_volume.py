@@ -72,17 +72,20 @@ def test_kde_integrates_to_one_and_peaks_at_concentrated_bin():
     assert int(jnp.argmax(vals)) == 40
 
 
-@settings(max_examples=30, deadline=None)
-@given(st.integers(2, 64), st.data())
-def test_onehot_distribution_occupancy_round_trip(num_bins, data):
-    cfg = fj.FusionConfig(width=8, height=6, num_bins=num_bins)
-    k = data.draw(st.integers(0, num_bins - 1))
-    p = jnp.zeros((1, 1, num_bins)).at[..., k].set(1.0)
-    occ = fj.distribution_to_occupancy(p)
+@pytest.mark.parametrize("num_bins", [2, 3, 16, 64])
+def test_onehot_distribution_occupancy_round_trip(num_bins):
+    # Every one-hot ray at once (ray k has its mass in bin k): exhaustive over k, one compilation per
+    # number of bins (a property test drawing num_bins compiled once per draw, 87 s for 30 draws).
+    cfg = fj.FusionConfig(width=num_bins, height=2, num_bins=num_bins)
+    p = jnp.stack([jnp.eye(num_bins)] * 2)
+    occ = np.asarray(fj.distribution_to_occupancy(p))
     # Free before the surface, occupied at it, unknown (1/2) behind it.
-    expected = np.where(np.arange(num_bins) < k, 0.0, np.where(np.arange(num_bins) == k, 1.0, 0.5))
-    np.testing.assert_allclose(np.asarray(occ[0, 0]), expected, atol=1e-7)
-    np.testing.assert_allclose(np.asarray(fj.occupancy_to_distribution(occ, cfg)), np.asarray(p), atol=1e-6)
+    j, k = np.meshgrid(np.arange(num_bins), np.arange(num_bins))  # j: voxel, k: ray's bin
+    expected = np.where(j < k, 0.0, np.where(j == k, 1.0, 0.5))
+    np.testing.assert_allclose(occ, np.stack([expected] * 2), atol=1e-7)
+    np.testing.assert_allclose(
+        np.asarray(fj.occupancy_to_distribution(jnp.asarray(occ), cfg)), np.asarray(p), atol=1e-6
+    )
 
 
 def test_occupancy_of_spread_distribution_matches_marginal():

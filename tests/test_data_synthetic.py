@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fusion_jax._camera import backproject, pose_from_matrix, relative_pose
+from fusion_jax._camera import as_pose, backproject, relative_pose
 from fusion_jax.data import (
     DEFAULT_EVAL_SEED,
     DataError,
@@ -32,9 +32,7 @@ def warp_errors(src, dst) -> tuple[float, float, float, float]:
     """
     k = dst.intrinsics
     pts = np.asarray(backproject(jnp.asarray(dst.depth), k)).reshape(-1, 3)
-    t_src_dst = relative_pose(
-        pose_from_matrix(dst.world_from_camera), pose_from_matrix(src.world_from_camera)
-    )
+    t_src_dst = relative_pose(as_pose(dst.world_from_camera), as_pose(src.world_from_camera))
     uv, z = src.intrinsics.project(t_src_dst.apply(jnp.asarray(pts)))
     uv, z = np.asarray(uv), np.asarray(z)
     h, w = dst.depth.shape

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fusion_jax._camera import Intrinsics, backproject, pose_from_matrix, relative_pose
+from fusion_jax._camera import Intrinsics, as_pose, backproject, relative_pose
 from fusion_jax._config import FusionConfig
 from fusion_jax.data import (
     TUM_CALIBRATIONS,
@@ -213,12 +213,13 @@ def test_quaternion_round_trip():
 
 
 def test_calibrations_by_name(tmp_path):
-    k, dist = calibration_for("rgbd_dataset_freiburg1_xyz")
+    k, dist, size = calibration_for("rgbd_dataset_freiburg1_xyz")
+    assert size == (640, 480)
     assert float(k.fx) == pytest.approx(517.306408) and float(k.cy) == pytest.approx(255.313989)
     np.testing.assert_allclose(dist, [0.262383, -0.953104, -0.005358, 0.002628, 1.163314])
-    k2, _ = calibration_for(Path("/somewhere/rgbd_dataset_freiburg2_desk"))
+    k2, _, _ = calibration_for(Path("/somewhere/rgbd_dataset_freiburg2_desk"))
     assert float(k2.fx) == pytest.approx(520.908620)
-    k3, d3 = calibration_for("rgbd_dataset_freiburg3_long_office_household")
+    k3, d3, _ = calibration_for("rgbd_dataset_freiburg3_long_office_household")
     assert (float(k3.fx), float(k3.fy), float(k3.cx), float(k3.cy)) == pytest.approx(
         (535.4, 539.2, 320.1, 247.6)
     )
@@ -232,18 +233,24 @@ def test_intrinsics_file_takes_precedence(tmp_path):
     folder = tmp_path / "rgbd_dataset_freiburg1_fake"
     folder.mkdir()
     (folder / "intrinsics.txt").write_text("525 525 319.5 239.5\n")
-    k, dist = calibration_for(folder)
-    assert float(k.fx) == 525.0 and not np.any(dist)
+    k, dist, size = calibration_for(folder)
+    assert float(k.fx) == 525.0 and not np.any(dist) and size is None
     (folder / "intrinsics.txt").write_text("500 501 320 240 0.1 0 0 0 0\n")
-    k, dist = calibration_for(folder)
-    assert float(k.fy) == 501.0 and dist[0] == pytest.approx(0.1)
-    (folder / "intrinsics.txt").write_text("1 2 3\n")
-    with pytest.raises(DataError, match="intrinsics.txt"):
-        calibration_for(folder)
+    k, dist, size = calibration_for(folder)
+    assert float(k.fy) == 501.0 and dist[0] == pytest.approx(0.1) and size is None
+    (folder / "intrinsics.txt").write_text("500 501 320 240 0.1 0 0 0 0 640 480\n")
+    assert calibration_for(folder)[2] == (640, 480)
+    (folder / "intrinsics.txt").write_text("500 501 320 240 640 480\n")
+    k, dist, size = calibration_for(folder)
+    assert size == (640, 480) and not np.any(dist) and float(k.cx) == 320.0
+    for bad in ("1 2 3", "0 500 320 240", "nan 500 320 240", "500 500 320 240 640.5 480"):
+        (folder / "intrinsics.txt").write_text(bad + "\n")
+        with pytest.raises(DataError, match="intrinsics.txt"):
+            calibration_for(folder)
 
 
 def test_fr1_intrinsics_scaled_to_keyframe():
-    k, _ = calibration_for("rgbd_dataset_freiburg1_rpy")
+    k, _, _ = calibration_for("rgbd_dataset_freiburg1_rpy")
     s = k.scaled(0.4, 0.4)
     assert float(s.fx) == pytest.approx(517.306408 * 0.4, rel=1e-6)
     assert float(s.fy) == pytest.approx(516.469215 * 0.4, rel=1e-6)
@@ -289,9 +296,11 @@ def test_load_tum_small_folder(tmp_path):
     depth = [1.004, 1.030, 1.070, 1.131]  # rgb 1.100 has nothing within 20 ms
     gt = [0.99, 1.05, 1.10]  # rgb 1.133 lies after the gt span
     root = write_tum(tmp_path / "seq", rgb, depth, gt)
-    with pytest.raises(DataError, match=r"1\.100000\.png: no depth frame within 0\.02 s \(nearest 0\.030 s"):
-        load_tum(root, config=SMALL)
-    seq = load_tum(root, config=SMALL, drop_unmatched=True)
+    with pytest.raises(
+        DataError, match=r"1\.100000\.png: no depth frame within 0\.02 s \(the nearest is 0\.030"
+    ):
+        load_tum(root, config=SMALL, strict=True)
+    seq = load_tum(root, config=SMALL)
     assert seq.dropped == {"no_depth": 1, "no_pose": 1}
     assert [f.timestamp for f in seq.frames] == pytest.approx([1.000, 1.033, 1.066])
     f = seq.frames[1]
@@ -306,13 +315,15 @@ def test_load_tum_small_folder(tmp_path):
     assert float(f.intrinsics.fx) == pytest.approx(60 * 0.4)
     assert float(f.intrinsics.cx) == pytest.approx(40 * 0.4 - 0.5)
     assert f.normals is None and f.boundaries is None
-    assert len(load_tum(root, config=SMALL, max_frames=2, drop_unmatched=True)) == 2
+    assert len(load_tum(root, config=SMALL, max_frames=2)) == 2
 
 
 @pytest.mark.parametrize("bad", [0, -1, 1.5, True, "3"])
 def test_load_tum_max_frames_must_be_positive_int(tmp_path, bad):
     root = write_tum(tmp_path / "seq", [1.0], [1.0], [0.9, 1.1])
-    with pytest.raises(DataError, match="max_frames"):
+    # A value of the wrong type is refused by our check, or under the test suite's runtime type checking
+    # (jaxtyping + beartype, see pyproject.toml) as a TypeError first: either way an error naming it.
+    with pytest.raises((DataError, TypeError), match="max_frames"):
         load_tum(root, config=SMALL, max_frames=bad)
 
 
@@ -352,6 +363,89 @@ def test_load_tum_depth_not_16_bit(tmp_path):
     cv2.imwrite(str(root / "depth" / "1.000000.png"), np.full((60, 80), 10, np.uint8))
     with pytest.raises(DataError, match=r"16-bit.*1\.000000\.png"):
         load_tum(root, config=SMALL)
+
+
+def write_tum_30hz(root: Path, n: int, *, size=(80, 60), seed=0) -> Path:
+    """A TUM folder timed like a real one: RGB and depth at about 30 Hz with jitter, depth about 5 ms
+    after its RGB frame. At a few frames k the sensor dropped the depth of frame k + 1 and the depth of
+    frame k came 17 ms late, 15.5 ms before RGB k + 1: the one-to-one association gives it to RGB k + 1,
+    the nearer, and RGB k is left without depth although a depth frame lies within 0.02 s of it (the
+    case of TUM's own fr1 sequences)."""
+    rng = np.random.default_rng(seed)
+    rgb = 1305031102.0 + 0.0333 * np.arange(n) + rng.uniform(-0.001, 0.001, n)
+    depth = rgb + 0.005 + rng.uniform(-0.001, 0.001, n)
+    keep = np.ones(n, bool)
+    for k in (7, 19, 31):
+        depth[k] = rgb[k + 1] - 0.0155
+        keep[k + 1] = False
+    gt = np.linspace(rgb[0] - 0.1, rgb[-1] + 0.1, 3 * n)
+    return write_tum(root, list(rgb), list(depth[keep]), list(gt), size=size)
+
+
+def test_load_tum_30hz_folder_association_as_associate_py(tmp_path):
+    root = write_tum_30hz(tmp_path / "seq", 40)
+    rgb_t, _ = read_tum_list(root / "rgb.txt")
+    dep_t, _ = read_tum_list(root / "depth.txt")
+    pairs = associate(rgb_t, dep_t)
+    assert pairs == _associate_py(rgb_t, dep_t, 0.02)
+    lost = len(rgb_t) - len(pairs)
+    assert lost == 3
+    seq = load_tum(root, config=SMALL)  # default: skipped and counted, as associate.py
+    assert seq.dropped == {"no_depth": lost, "no_pose": 0} and len(seq) == len(pairs)
+    # --strict names the frame and the real cause: its nearest depth frame went to another RGB frame.
+    with pytest.raises(
+        DataError, match=r"its nearest depth frame \(0\.0\d\d s away\) is paired with rgb/"
+    ) as e:
+        load_tum(root, config=SMALL, strict=True)
+    assert "nearer" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_load_tum_time_offset_reads_ground_truth_earlier(tmp_path):
+    # gt: translation x = t. With time_offset 0.02 the pose of the frame at t is the trajectory at t - 0.02.
+    root = write_tum(tmp_path / "seq", [1.0, 1.033], [1.0, 1.033], [0.9, 1.2])
+    a = load_tum(root, config=SMALL)
+    b = load_tum(root, config=SMALL, time_offset=0.02)
+    np.testing.assert_allclose(a.frames[0].world_from_camera[0, 3], 1.0, atol=1e-9)
+    np.testing.assert_allclose(b.frames[0].world_from_camera[0, 3], 0.98, atol=1e-9)
+    # An offset can push frames out of the ground-truth span: counted as no_pose.
+    c = load_tum(root, config=SMALL, time_offset=-0.18)
+    assert c.dropped["no_pose"] == 1
+    for bad in (float("nan"), "0.02", True):
+        with pytest.raises((DataError, TypeError), match="time_offset"):
+            load_tum(root, config=SMALL, time_offset=bad)
+
+
+def test_load_tum_half_size_images_scale_the_calibration(tmp_path):
+    # The same scene at 80x60 and 40x30, calibrated at 80x60: the keyframe intrinsics must agree.
+    full = write_tum(tmp_path / "full", [1.0], [1.0], [0.9, 1.1], intrinsics="60 60 39.5 29.5 80 60")
+    half = write_tum(
+        tmp_path / "half", [1.0], [1.0], [0.9, 1.1], size=(40, 30), intrinsics="60 60 39.5 29.5 80 60"
+    )
+    kf, kh = (
+        load_tum(full, config=SMALL).frames[0].intrinsics,
+        load_tum(half, config=SMALL).frames[0].intrinsics,
+    )
+    for a, b in zip((kf.fx, kf.fy, kf.cx, kf.cy), (kh.fx, kh.fy, kh.cx, kh.cy), strict=True):
+        assert float(a) == pytest.approx(float(b), rel=1e-6)
+    # Another aspect ratio is an error naming the file and both sizes.
+    crop = write_tum(
+        tmp_path / "crop", [1.0], [1.0], [0.9, 1.1], size=(60, 60), intrinsics="60 60 39.5 29.5 80 60"
+    )
+    with pytest.raises(DataError, match=r"60x60 but the calibration is for 80x60.*1\.000000\.png"):
+        load_tum(crop, config=SMALL)
+
+
+def test_load_tum_fr1_calibration_scaled_for_320x240(tmp_path):
+    # A freiburg1 folder with 320x240 images: K is the 640x480 factory calibration halved (centres mapped).
+    root = write_tum(
+        tmp_path / "rgbd_dataset_freiburg1_small", [1.0], [1.0], [0.9, 1.1], size=(320, 240), intrinsics=None
+    )
+    k = load_tum(root).frames[0].intrinsics
+    k640, _, _ = calibration_for("freiburg1")
+    want = k640.scaled(0.5, 0.5).scaled(256 / 320, 192 / 240)
+    assert float(k.fx) == pytest.approx(float(want.fx), rel=1e-6)
+    assert float(k.cx) == pytest.approx(float(want.cx), rel=1e-6)
+    assert float(k.fx) == pytest.approx(517.306408 * 0.4, rel=1e-6)
 
 
 def test_load_tum_no_rgb_has_depth(tmp_path):
@@ -396,9 +490,7 @@ def warp_errors(src, dst) -> tuple[float, float]:
     """Mean grey error of dst against src warped by dst's depth and the poses, and against src unwarped."""
     k = dst.intrinsics
     pts = np.asarray(backproject(jnp.asarray(dst.depth), k)).reshape(-1, 3)
-    t_src_dst = relative_pose(
-        pose_from_matrix(dst.world_from_camera), pose_from_matrix(src.world_from_camera)
-    )
+    t_src_dst = relative_pose(as_pose(dst.world_from_camera), as_pose(src.world_from_camera))
     q = np.asarray(t_src_dst.apply(jnp.asarray(pts)))
     uv, z = src.intrinsics.project(jnp.asarray(q))
     uv, z = np.asarray(uv), np.asarray(z)

@@ -45,13 +45,40 @@ def run_cli(*args, cwd=ROOT):
     )
 
 
+def retime_like_a_complete_tum_sequence(seq: Path) -> None:
+    """Make RGB frame 1 lose its depth in the one-to-one association, as a few frames of every complete
+    TUM sequence do: the sensor dropped depth frame 2 and depth frame 1 came late, 15.5 ms before RGB
+    frame 2 (and 17.8 ms after RGB frame 1), so associate.py gives it to RGB frame 2."""
+    rgb = [line.split() for line in (seq / "rgb.txt").read_text().splitlines() if not line.startswith("#")]
+    lines = [line for line in (seq / "depth.txt").read_text().splitlines() if not line.startswith("#")]
+    depth = [line.split() for line in lines]
+    depth[1][0] = f"{float(rgb[2][0]) - 0.0155:.6f}"
+    del depth[2]
+    (seq / "depth.txt").write_text("\n".join(" ".join(d) for d in depth) + "\n")
+
+
 def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
+    import shutil
+
+    seq = tmp_path / "tiny"
+    shutil.copytree(tiny_sequence, seq)
+    retime_like_a_complete_tum_sequence(seq)
     out = tmp_path / "results"
-    r = run_cli("--path", str(tiny_sequence), "--out", str(out), "--no-progress")
+    # The temporary folder of a killed run (its pid is gone) is removed; a live one's would be kept.
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    )
+    stale = out / f".tiny.tmp-{int(dead.stdout)}-abc123"
+    stale.mkdir(parents=True)
+    r = run_cli("--path", str(seq), "--out", str(out), "--no-progress")
     assert r.returncode == 0, r.stderr[-2000:]
     folder = out / "tiny"
     assert f"results in {folder}/" in r.stdout
+    assert "RGB frames dropped: 1 with no depth frame" in r.stdout.strip().splitlines()[-1]
+    assert not stale.exists()
+    assert (folder.stat().st_mode & 0o777) == 0o755
     metrics = json.loads((folder / "metrics.json").read_text())
+    assert metrics["dropped"] == {"no_depth": 1, "no_pose": 0}
     for table, rows in {
         "fusion": ("network", "photometric", "fused", "constant"),
         "regularisation": ("none", "smoothing", "tv", "normals"),
@@ -59,9 +86,16 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
     }.items():
         for row in rows:
             m = metrics[table][row]
-            assert set(m) == {"l1_rel", "l2_rel", "rmse", "delta1", "rmse_log"}
+            assert set(m) == {"l1_rel", "l2_rel", "rmse", "delta1", "rmse_log", "keyframes", "failed"}
             assert 0 <= m["l1_rel"] < 5 and 0 <= m["delta1"] <= 1
-    assert metrics["frames"] == 4 and metrics["keyframes"] >= 1
+            assert m["keyframes"] == metrics["keyframes"] and m["failed"] == 0
+            for k in metrics["per_keyframe"]:
+                solve = k["rows"][f"{table}/{row}"]
+                assert isinstance(solve["converged"], bool) and solve["steps"] >= 0
+    assert metrics["frames"] == 3 and metrics["keyframes"] >= 1
+    assert metrics["failed_keyframes"] == 0
+    assert set(metrics["stage_times_s"]) == {"network", "photometric", "warping", "extraction"}
+    assert metrics["stage_times_s"]["extraction"] > 0 and metrics["stage_times_s"]["network"] > 0
     assert metrics["prior"].startswith("network:")
     assert metrics["regularisation"]["normals"] == metrics["fusion"]["fused"] == metrics["warping"]["on"]
     assert "pooled" in metrics
@@ -73,6 +107,35 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
         assert img is not None and img.shape[0] > 200 and img.shape[1] > 400
         assert img.std() > 10  # not a blank canvas
     assert not list(out.glob(".*"))  # no temporaries left
+
+
+def test_eval_cli_ctrl_c_leaves_results_unchanged(tiny_sequence, tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "results"
+    (out / "tiny").mkdir(parents=True)
+    (out / "tiny" / "metrics.json").write_text("old\n")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "eval", "--path", str(tiny_sequence), "--out", str(out)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    # Wait until the run is under way (the progress bar is on stderr), then interrupt it.
+    seen = ""
+    deadline = time.time() + 300
+    while "frames" not in seen and time.time() < deadline:
+        seen += proc.stderr.read(1)
+    proc.send_signal(signal.SIGINT)
+    _, rest = proc.communicate(timeout=120)
+    assert proc.returncode == 130, (seen + rest)[-2000:]
+    last = (seen + rest).strip().splitlines()[-1]
+    assert last.endswith(f"error: interrupted; {out}/tiny unchanged"), last
+    assert "Traceback" not in seen + rest
+    assert (out / "tiny" / "metrics.json").read_text() == "old\n"
+    assert not list(out.glob(".*"))
 
 
 def _one_line_error(r, *needles):
@@ -91,6 +154,10 @@ def _one_line_error(r, *needles):
         (["--frames", "x"], ["FRAMES must be a positive integer, got 'x'"]),
         (["--path", "/nonexistent/seq"], ["/nonexistent/seq"]),
         (["--checkpoint", "/nonexistent/ckpt.msgpack"], ["/nonexistent/ckpt.msgpack"]),
+        (["--lambda-normal", "nan"], ["a weight must be finite and >= 0, got 'nan'"]),
+        (["--lambda-normal", "-1"], ["a weight must be finite and >= 0, got '-1'"]),
+        (["--time-offset", "x"], ["--time-offset must be a finite number of seconds, got 'x'"]),
+        (["--time-offset", "inf"], ["--time-offset must be a finite number of seconds, got 'inf'"]),
     ],
 )
 def test_eval_cli_bad_input(args, needles, tmp_path, capsys):
@@ -106,7 +173,7 @@ def test_eval_cli_bad_input(args, needles, tmp_path, capsys):
     assert not out.exists() or not any(out.iterdir())
 
 
-def test_eval_cli_bad_files(tiny_sequence, tmp_path, capsys):
+def test_eval_cli_bad_files(tiny_sequence, tmp_path, capfd):
     import shutil
 
     # A depth PNG that is 8-bit, and then a truncated one: exit 2 naming the file, nothing in results/.
@@ -120,9 +187,29 @@ def test_eval_cli_bad_files(tiny_sequence, tmp_path, capsys):
             depth.write_bytes(depth.read_bytes()[:200])
         out = tmp_path / f"results_{kind}"
         assert main(["--path", str(seq), "--out", str(out), "--no-progress"]) == 2
-        err = capsys.readouterr().err.strip().splitlines()
+        # capfd: file descriptor 2 itself, where libpng would print its own "libpng error" line.
+        err = capfd.readouterr().err.strip().splitlines()
         assert len(err) == 1 and depth.name in err[0], err
         assert not out.exists()
+
+
+def test_eval_cli_too_few_frames_says_why(tiny_sequence, tmp_path, capsys):
+    import shutil
+
+    seq = tmp_path / "nopose"
+    shutil.copytree(tiny_sequence, seq)
+    lines = (seq / "groundtruth.txt").read_text().splitlines()
+    data = [line for line in lines if not line.startswith("#")]
+    first_rgb = float(
+        [x for x in (seq / "rgb.txt").read_text().splitlines() if not x.startswith("#")][0].split()[0]
+    )
+    # The ground truth now starts after the first RGB frame ... and ends before the second.
+    keep = [line for line in data if first_rgb - 0.001 < float(line.split()[0]) < first_rgb + 0.02]
+    (seq / "groundtruth.txt").write_text("\n".join(keep) + "\n")
+    assert main(["--path", str(seq), "--out", str(tmp_path / "r"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "need at least 2 usable frames, got 1" in err[0], err
+    assert "3 RGB frames dropped for lying outside the ground-truth time span" in err[0], err
 
 
 def test_eval_cli_rgb_without_depth_and_missing_ground_truth(tiny_sequence, tmp_path, capsys):
@@ -137,11 +224,11 @@ def test_eval_cli_rgb_without_depth_and_missing_ground_truth(tiny_sequence, tmp_
     )
     last_rgb = [line for line in (seq / "rgb.txt").read_text().splitlines() if not line.startswith("#")][-1]
     out = tmp_path / "results"
-    assert main(["--path", str(seq), "--out", str(out), "--no-progress"]) == 2
+    assert main(["--path", str(seq), "--out", str(out), "--no-progress", "--strict"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and last_rgb.split()[1] in err[0] and "no depth frame within 0.02 s" in err[0], err
     assert not out.exists()
     (seq / "groundtruth.txt").unlink()
-    assert main(["--path", str(seq), "--out", str(out), "--no-progress", "--drop-unmatched"]) == 2
+    assert main(["--path", str(seq), "--out", str(out), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "groundtruth.txt" in err[0], err

@@ -218,3 +218,34 @@ def test_cli_init_from_checks_architecture(setup, capsys, tmp_path):
         [*common, "--init-from", str(path), "--backbone", "tiny", "--bottleneck-features", "8"],
         "decoder_features (8, 8, 8) in file, (64, 32, 16) expected",
     )
+
+
+def test_cli_ctrl_c_saves_a_checkpoint_and_says_how_to_resume(tmp_path):
+    import signal
+    import time
+
+    workdir = tmp_path / "w"
+    cmd = [
+        sys.executable, "-m", "train", "--data", "synthetic:2", "--synthetic-dir", str(tmp_path / "s"),
+        "--synthetic-frames", "4", "--backbone", "tiny", "--bottleneck-features", "8", "--decoder-features",
+        "8,8,8", "--width", "32", "--height", "24", "--num-bins", "16", "--steps", "100000", "--batch-size",
+        "2", "--ckpt-every", "100000", "--val-every", "100000", "--log-every", "1", "--no-progress",
+        "--workdir", str(workdir),
+    ]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    line = ""
+    while '"step": 3' not in line and time.time() < deadline:  # a few steps done (JSON log lines)
+        line = proc.stdout.readline()
+        if not line and proc.poll() is not None:
+            break
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    last = err.strip().splitlines()[-1]
+    assert "interrupted at step" in last and "resume with --resume" in last, last
+    assert "Traceback" not in err
+    step = int(last.split("interrupted at step ")[1].split(";")[0])
+    assert step >= 3
+    assert (workdir / "latest.msgpack").is_file()
+    assert load_checkpoint(workdir / "latest.msgpack").metadata["backbone"] == "tiny"

@@ -107,22 +107,31 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _resolve_pretrained(args) -> str | None:
+def _resolve_pretrained(args) -> tuple[str | None, str | None]:
+    """(weights file or None, a note for the log or None). The note is printed only once the data has
+    loaded, so that a run that fails on bad input prints its one error line and nothing else."""
     from .convert_efficientnet_lite0 import DEFAULT_NPZ
 
     if args.pretrained == "none":
-        return None
+        return None, None
     if args.pretrained == "auto":
         if args.backbone == "efficientnet_lite0" and DEFAULT_NPZ.is_file():
-            return str(DEFAULT_NPZ)
-        print(f"note: no ImageNet weights for {args.backbone} found; training from scratch", file=sys.stderr)
-        return None
+            return str(DEFAULT_NPZ), None
+        return None, f"note: no ImageNet weights for {args.backbone} found; training from scratch"
     if not Path(args.pretrained).is_file():
         raise PretrainedError(f"pretrained weights not found: {args.pretrained}")
-    return args.pretrained
+    return args.pretrained, None
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # before training started (reading data, compiling): nothing to save
+        print("python -m train: error: interrupted before the first step; nothing saved", file=sys.stderr)
+        return 130
+
+
+def _main(argv: list[str] | None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     for name in ("steps", "batch_size", "ckpt_every", "log_every", "num_bins"):
@@ -146,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         TrainConfig,
         Trainer,
         TrainError,
+        TrainInterrupted,
         constant_prior_l1_rel,
         init_variables,
         make_model,
@@ -162,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
             }
             variables = load_checkpoint(args.init_from, expected=expected).variables
         # Weights come from --init-from when given; otherwise ImageNet (or nothing) for the encoder.
-        pretrained = None if args.init_from is not None else _resolve_pretrained(args)
+        pretrained, note = (None, None) if args.init_from is not None else _resolve_pretrained(args)
         t = time.time()
         sources = [
             load_source(
@@ -184,6 +194,8 @@ def main(argv: list[str] | None = None) -> int:
             + f" [{time.time() - t:.0f} s]",
             file=sys.stderr,
         )
+        if note:
+            print(note, file=sys.stderr)
         hist = mean_bin_histogram(sources, config)
         tc = TrainConfig(
             steps=args.steps,
@@ -238,6 +250,9 @@ def main(argv: list[str] | None = None) -> int:
             export_path=args.export,
             progress=not args.no_progress,
         )
+    except TrainInterrupted as e:
+        print(f"python -m train: {e}", file=sys.stderr)
+        return 130
     except (DataError, PretrainedError, CheckpointError, TrainError) as e:
         print(
             f"python -m train: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}",

@@ -113,6 +113,14 @@ def compute_losses(model, config: FusionConfig, tc: TrainConfig, params, batch_s
     )
 
 
+class TrainInterrupted(Exception):
+    """Ctrl-C during training, after the last completed step was checkpointed (``run``)."""
+
+    def __init__(self, step: int, workdir: Path):
+        super().__init__(f"interrupted at step {step}; checkpoint saved in {workdir}; resume with --resume")
+        self.step, self.workdir = step, workdir
+
+
 class TrainError(ValueError):
     """A run that cannot start (bad batch size for the devices, existing checkpoints without --resume)."""
 
@@ -322,6 +330,15 @@ def run(
                 tqdm.write(f"step {done} validation {json.dumps(last_val)}", file=sys.stderr)
             if done % tc.ckpt_every == 0 or done == stop:
                 save(done)
+    except KeyboardInterrupt:
+        # Keep the work done: checkpoint the last completed step (a step is applied whole or not at all),
+        # then tell the CLI, which says how to resume.
+        loader.close()
+        bar.close()
+        if mngr.latest_step() != trainer.step:
+            save(trainer.step)
+        mngr.close()
+        raise TrainInterrupted(trainer.step, workdir) from None
     finally:
         loader.close()
         bar.close()

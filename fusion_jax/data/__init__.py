@@ -16,6 +16,7 @@ from ._targets import boundaries_from_depth, normals_from_depth
 from ._tum import (
     TUM_CALIBRATIONS,
     associate,
+    calibration_at_size,
     calibration_for,
     interpolate_pose,
     load_tum,
@@ -34,6 +35,7 @@ __all__ = [
     "associate",
     "atomic_dir",
     "boundaries_from_depth",
+    "calibration_at_size",
     "calibration_for",
     "interpolate_pose",
     "load_scannet",

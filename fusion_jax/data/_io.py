@@ -16,7 +16,11 @@ Resizing rules (every reader uses them, so training and evaluation see the same 
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import os
+import sys
+import tempfile
 from pathlib import Path
 
 import cv2
@@ -54,10 +58,40 @@ def require_file(path: Path, what: str) -> Path:
     return path
 
 
+@contextlib.contextmanager
+def _stderr_captured():
+    """Capture what C libraries write to file descriptor 2 (libpng's "libpng error: Read Error" on a
+    truncated file) so that our one-line DataError is the only thing the user sees. Yields a callable
+    returning the captured text."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as sink:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield lambda: (sink.seek(0), sink.read().decode(errors="replace"))[1]
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
+def imread(path: Path, flags: int) -> np.ndarray | None:
+    """``cv2.imread`` without the decoder's own messages on stderr; None when unreadable or truncated.
+
+    OpenCV's PNG and JPEG decoders print to the process's stderr on a damaged file and may still return
+    a partly decoded image (JPEG); any decoder message is therefore treated as a failed read.
+    """
+    with _stderr_captured() as captured:
+        img = cv2.imread(str(path), flags)
+        noise = captured()
+    if img is not None and ("error" in noise.lower() or "premature end" in noise.lower()):
+        return None
+    return img
+
+
 def read_color(path: Path) -> Float[np.ndarray, "H W 3"]:
     """An 8-bit colour image as float32 RGB in [0, 1]."""
     require_file(path, "colour image")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    img = imread(path, cv2.IMREAD_COLOR)
     if img is None:
         raise DataError(f"unreadable or truncated image: {path}")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
@@ -66,7 +100,7 @@ def read_color(path: Path) -> Float[np.ndarray, "H W 3"]:
 def read_depth_png(path: Path, scale: float, invalid: tuple[int, ...] = (0,)) -> Float[np.ndarray, "H W"]:
     """A 16-bit single-channel depth PNG as float32 metres (raw / scale), 0 where raw is in ``invalid``."""
     require_file(path, "depth image")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    raw = imread(path, cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise DataError(f"unreadable or truncated depth PNG: {path}")
     if raw.dtype != np.uint16 or raw.ndim != 2:

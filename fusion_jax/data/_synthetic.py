@@ -9,7 +9,7 @@ path with ~0.8 m of translation and some rotation looking into the room.
 Output folder (read it with ``load_tum``):
 ``rgb/<t>.png`` 8-bit, ``depth/<t>.png`` 16-bit z-depth x 5000 (0 = none), ``rgb.txt``, ``depth.txt``
 (depth stamps a few ms off the rgb stamps so association is exercised), ``groundtruth.txt`` (camera-to-world
-at 3x the frame rate, the frame times among the samples), ``intrinsics.txt`` (``fx fy cx cy``),
+at 3x the frame rate, the frame times among the samples), ``intrinsics.txt`` (``fx fy cx cy width height``),
 ``normals/<t>.png`` (camera-frame unit normals facing the camera, 16-bit RGB PNG of (n + 1) / 2 * 65535, file
 channel R = n.x, G = n.y, B = n.z; (0, 0, 0) = none), ``boundaries/<t>.png`` (8-bit, 255 = occlusion
 boundary, from ``boundaries_from_depth`` at full resolution) and ``scene.json`` (generator, version, seed...).
@@ -355,7 +355,8 @@ def _write_into(folder: Path, seed: int, num_frames: int, width: int, height: in
     for sub in ("rgb", "depth", "normals", "boundaries"):
         (folder / sub).mkdir()
     fx, fy, cx, cy = default_intrinsics(width, height)
-    (folder / "intrinsics.txt").write_text(f"{fx:.6f} {fy:.6f} {cx:.6f} {cy:.6f}\n")
+    # The calibration's own image size goes with it (see calibration_for).
+    (folder / "intrinsics.txt").write_text(f"{fx:.6f} {fy:.6f} {cx:.6f} {cy:.6f} {width} {height}\n")
 
     def s_of(t: float) -> float:
         return (t - BASE_TIME) / ((num_frames - 1) / FRAME_RATE) if num_frames > 1 else 0.0

@@ -19,6 +19,7 @@ from .._config import FusionConfig
 from ._frame import DataError, Frame, Sequence
 from ._io import (
     check_max_frames,
+    imread,
     read_color,
     read_depth_png,
     read_numbers,
@@ -31,6 +32,8 @@ from ._io import (
 
 DEPTH_SCALE = 5000.0  # TUM depth PNG value / 5000 = metres
 MAX_DT = 0.02  # seconds: TUM's associate.py default
+# TUM writes quaternions with 4 decimals (norm error up to ~2e-4); anything past 1 % is not a rotation.
+QUATERNION_ATOL = 1e-2
 
 _DEFAULT_CONFIG = FusionConfig()  # frozen, so one shared default is safe
 
@@ -129,9 +132,14 @@ def read_groundtruth(path: str | Path) -> tuple[Float[np.ndarray, " N"], Float[n
             vals = [float(p) for p in parts]
         except ValueError:
             vals = []
-        if len(vals) != 8 or not np.all(np.isfinite(vals)) or np.linalg.norm(vals[4:]) < 1e-9:
+        if len(vals) != 8 or not np.all(np.isfinite(vals)):
             raise DataError(
                 f"{path}:{lineno}: expected 'timestamp tx ty tz qx qy qz qw', got {' '.join(parts)!r}"
+            )
+        norm = float(np.linalg.norm(vals[4:]))
+        if abs(norm - 1.0) > QUATERNION_ATOL:  # normalising noise would make an arbitrary rotation
+            raise DataError(
+                f"{path}:{lineno}: quaternion norm is {norm:.6g}, need 1 (within {QUATERNION_ATOL})"
             )
         rows.append(vals)
     if not rows:
@@ -142,14 +150,16 @@ def read_groundtruth(path: str | Path) -> tuple[Float[np.ndarray, " N"], Float[n
     return arr[:, 0], poses
 
 
-def associate(rgb_times, depth_times, max_dt: float = MAX_DT) -> list[tuple[int, int]]:
-    """Index pairs (i_rgb, i_depth) as TUM's associate.py: greedy by smallest |dt|, each once, |dt| < max_dt.
+def associate(rgb_times, depth_times, max_dt: float = MAX_DT, offset: float = 0.0) -> list[tuple[int, int]]:
+    """Index pairs (i_rgb, i_depth) exactly as TUM's associate.py: one-to-one, nearest pairs first.
 
-    Returned sorted by rgb index. Only pairs within max_dt are candidates, found by bisection (the
+    Candidates are the pairs with |t_rgb - (t_depth + offset)| < max_dt (``offset`` is associate.py's
+    ``--offset``, added to the second stream's timestamps); they are taken in order of increasing |dt|,
+    each frame at most once. Returned sorted by rgb index. Candidates are found by bisection (the
     quadratic all-pairs list of associate.py is too slow for long sequences; the result is the same).
     """
     a = np.asarray(rgb_times, dtype=np.float64)
-    b = np.asarray(depth_times, dtype=np.float64)
+    b = np.asarray(depth_times, dtype=np.float64) + float(offset)
     order_b = np.argsort(b, kind="stable")
     sb = b[order_b]
     cands = []
@@ -168,6 +178,23 @@ def associate(rgb_times, depth_times, max_dt: float = MAX_DT) -> list[tuple[int,
             used_b.add(j)
             pairs.append((i, j))
     return sorted(pairs)
+
+
+def unmatched_reason(i: int, rgb_times, depth_times, pairs, rgb_files, max_dt: float = MAX_DT) -> str:
+    """Why RGB frame ``i`` got no depth frame in ``associate``: none near enough, or the near ones taken."""
+    t = float(rgb_times[i])
+    dep = np.asarray(depth_times, dtype=np.float64)
+    near = np.nonzero(np.abs(dep - t) < max_dt)[0]
+    if near.size == 0:
+        nearest = float(np.min(np.abs(dep - t))) if dep.size else float("inf")
+        return f"no depth frame within {max_dt} s (the nearest is {nearest:.3f} s away)"
+    owner = {j: k for k, j in pairs}
+    j = int(near[np.argmin(np.abs(dep[near] - t))])
+    k = owner[j]
+    return (
+        f"its nearest depth frame ({abs(dep[j] - t):.3f} s away) is paired with {rgb_files[k]}, "
+        f"which is nearer ({abs(dep[j] - rgb_times[k]):.3f} s; associate.py pairs each depth frame once)"
+    )
 
 
 def interpolate_pose(gt_times, gt_poses, t: float) -> Float[np.ndarray, "4 4"] | None:
@@ -216,30 +243,64 @@ TUM_CALIBRATIONS: dict[str, tuple[float, ...]] = {
 }
 
 
-def calibration_for(path_or_name: str | Path) -> tuple[Intrinsics, np.ndarray]:
-    """(intrinsics of the 640x480 image, 5 OpenCV distortion coefficients k1 k2 p1 p2 k3) of a sequence.
+TUM_CALIBRATION_SIZE = (640, 480)  # the factory calibrations are for the full-size Kinect images
 
-    ``<folder>/intrinsics.txt`` (``fx fy cx cy`` and optionally 5 distortion coefficients) wins when the
-    folder exists and has one (the synthetic sequences); otherwise the name must contain freiburg1/2/3
-    (or fr1/fr2/fr3), e.g. ``rgbd_dataset_freiburg1_xyz``.
+
+def calibration_for(path_or_name: str | Path) -> tuple[Intrinsics, np.ndarray, tuple[int, int] | None]:
+    """(intrinsics, 5 OpenCV distortion coefficients k1 k2 p1 p2 k3, the (width, height) they are for).
+
+    ``<folder>/intrinsics.txt`` wins when the folder exists and has one (the synthetic sequences): 4
+    numbers ``fx fy cx cy``, optionally followed by the 5 distortion coefficients, optionally followed by
+    the calibration's ``width height`` (4, 6, 9 or 11 numbers; without a size the calibration is taken
+    to be for the images as they are). Otherwise the name must contain freiburg1/2/3 (or fr1/fr2/fr3),
+    e.g. ``rgbd_dataset_freiburg1_xyz``: TUM's factory calibrations, for 640x480.
     """
     p = Path(path_or_name)
     own = p / "intrinsics.txt"
     if own.is_file():
         v = read_numbers(own, "intrinsics file")
-        if v.size not in (4, 9):
+        if v.size not in (4, 6, 9, 11) or not np.all(np.isfinite(v)):
             raise DataError(
-                f"intrinsics file must hold 'fx fy cx cy' and optionally 5 distortion coefficients: {own}"
+                "intrinsics file must hold 'fx fy cx cy', optionally 5 distortion coefficients, optionally "
+                f"'width height' (4, 6, 9 or 11 finite numbers), got {v.size}: {own}"
             )
+        if not (v[0] > 0 and v[1] > 0):
+            raise DataError(f"intrinsics file: fx and fy must be > 0, got fx={v[0]}, fy={v[1]}: {own}")
+        size = None
+        if v.size in (6, 11):
+            if not (v[-2] >= 1 and v[-1] >= 1 and v[-2] == int(v[-2]) and v[-1] == int(v[-1])):
+                raise DataError(f"intrinsics file: width and height must be positive integers: {own}")
+            size = (int(v[-2]), int(v[-1]))
+            v = v[:-2]
         dist = np.zeros(5) if v.size == 4 else v[4:]
-        return Intrinsics(*v[:4]), dist
+        return Intrinsics(*v[:4]), dist, size
     name = p.name.lower()
     for key, cal in TUM_CALIBRATIONS.items():
         if key in name or f"fr{key[-1]}" in name:
-            return Intrinsics(*cal[:4]), np.array(cal[4:], dtype=np.float64)
+            return Intrinsics(*cal[:4]), np.array(cal[4:], dtype=np.float64), TUM_CALIBRATION_SIZE
     raise DataError(
         f"cannot tell the TUM camera of {p.name!r}: need freiburg1/2/3 in its name or an intrinsics.txt"
     )
+
+
+def calibration_at_size(
+    k: Intrinsics, calibrated_size: tuple[int, int] | None, size: tuple[int, int], path: Path
+) -> Intrinsics:
+    """The intrinsics for images of ``size`` (width, height) from a calibration for ``calibrated_size``.
+
+    An image of another size with the same aspect ratio is taken to be the calibrated image resized
+    (e.g. 320x240 from 640x480): K is scaled with ``Intrinsics.scaled``. The distortion coefficients act
+    on normalised coordinates (x / z, y / z), so they are unchanged by a resize. Another aspect ratio
+    (a crop) cannot be told apart from a different camera: an error naming the file and both sizes.
+    """
+    if calibrated_size is None or tuple(size) == tuple(calibrated_size):
+        return k
+    (cw, ch), (w, h) = calibrated_size, size
+    if abs(w / h - cw / ch) > 0.01 * cw / ch:
+        raise DataError(
+            f"image is {w}x{h} but the calibration is for {cw}x{ch}, another aspect ratio (a crop?): {path}"
+        )
+    return k.scaled(w / cw, h / ch)
 
 
 def _intrinsics_tuple(k: Intrinsics) -> tuple[float, float, float, float]:
@@ -286,7 +347,7 @@ def read_normals_png(path: Path) -> Float[np.ndarray, "H W 3"]:
     Channel order in the file is R = n.x, G = n.y, B = n.z (cv2 reads BGR; we flip it back).
     """
     require_file(path, "normals image")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    raw = imread(path, cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise DataError(f"unreadable or truncated normals PNG: {path}")
     if raw.dtype != np.uint16 or raw.ndim != 3 or raw.shape[2] != 3:
@@ -300,7 +361,7 @@ def read_normals_png(path: Path) -> Float[np.ndarray, "H W 3"]:
 def read_boundaries_png(path: Path) -> Float[np.ndarray, "H W"]:
     """8-bit boundary map (255 = boundary) as float32 in [0, 1]."""
     require_file(path, "boundaries image")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    raw = imread(path, cv2.IMREAD_UNCHANGED)
     if raw is None or raw.ndim != 2:
         raise DataError(f"unreadable, truncated or non-greyscale boundaries PNG: {path}")
     return raw.astype(np.float32) / float(np.iinfo(raw.dtype).max)
@@ -319,43 +380,57 @@ def load_tum(
     *,
     config: FusionConfig = _DEFAULT_CONFIG,
     max_frames: int | None = None,
-    drop_unmatched: bool = False,
+    strict: bool = False,
+    time_offset: float = 0.0,
 ) -> Sequence:
     """Read a TUM RGB-D sequence folder into undistorted, resized, posed frames.
 
-    An RGB frame without a depth frame within 0.02 s is an error naming it, unless ``drop_unmatched``
-    (then it is dropped and counted as "no_depth", as TUM's associate.py does). Frames outside the
-    ground-truth time span are dropped ("no_pose"); ``max_frames`` keeps the first N frames that survive.
+    RGB and depth frames are associated as TUM's associate.py does (``associate``). An RGB frame left
+    without a depth frame is skipped and counted as ``dropped["no_depth"]`` (every complete TUM
+    sequence has a few), or with ``strict`` an error naming it and the real cause. An RGB frame outside
+    the ground-truth time span is skipped (``"no_pose"``). ``time_offset`` (seconds, associate.py's
+    ``--offset`` with groundtruth.txt as the second file) is added to the ground-truth timestamps: the
+    pose of an RGB frame at time t is the trajectory at t - time_offset (a positive offset reads the
+    motion capture earlier, for a camera whose timestamps lag its exposure). ``max_frames`` keeps the
+    first N frames that survive. Intrinsics and distortion belong to the calibration's own image size;
+    frames of another size are handled by ``calibration_at_size``.
     """
     max_frames = check_max_frames(max_frames)
+    if isinstance(time_offset, bool) or not isinstance(time_offset, int | float | np.floating):
+        raise DataError(f"time_offset must be a number of seconds, got {time_offset!r}")
+    if not np.isfinite(time_offset):
+        raise DataError(f"time_offset must be finite, got {time_offset!r}")
     root = require_dir(Path(path), "TUM sequence")
     rgb_t, rgb_f = read_tum_list(root / "rgb.txt")
     dep_t, dep_f = read_tum_list(root / "depth.txt")
     if not rgb_f:
         raise DataError(f"no frames listed in {root / 'rgb.txt'}")
     gt_t, gt_p = read_groundtruth(root / "groundtruth.txt")
-    k, dist = calibration_for(root)
+    k, dist, calibrated_size = calibration_for(root)
 
     pairs = associate(rgb_t, dep_t, MAX_DT)
     if not pairs:
         raise DataError(f"no RGB frame has a depth frame within {MAX_DT} s, e.g. {root / rgb_f[0]}")
     dropped = {"no_depth": len(rgb_f) - len(pairs), "no_pose": 0}
-    if dropped["no_depth"] and not drop_unmatched:
+    if dropped["no_depth"] and strict:
         first = sorted(set(range(len(rgb_f))) - {i for i, _ in pairs})[0]
-        nearest = float(np.min(np.abs(np.asarray(dep_t) - rgb_t[first]))) if len(dep_t) else float("inf")
+        reason = unmatched_reason(first, rgb_t, dep_t, pairs, rgb_f)
         raise DataError(
-            f"{root / rgb_f[first]}: no depth frame within {MAX_DT} s (nearest {nearest:.3f} s; "
-            f"{dropped['no_depth']} such RGB frames; pass drop_unmatched / --drop-unmatched to skip them)"
+            f"{root / rgb_f[first]}: {reason}; {dropped['no_depth']} RGB frames have no depth frame "
+            "(without strict / --strict they are skipped)"
         )
     chosen = []
     for i, j in pairs:
-        pose = interpolate_pose(gt_t, gt_p, rgb_t[i])
+        pose = interpolate_pose(gt_t + float(time_offset), gt_p, rgb_t[i])
         if pose is None:
             dropped["no_pose"] += 1
             continue
         chosen.append((i, j, pose))
     if not chosen:
-        raise DataError(f"no RGB frame lies within the ground-truth time span of {root / 'groundtruth.txt'}")
+        raise DataError(
+            f"no RGB frame lies within the ground-truth time span of {root / 'groundtruth.txt'} "
+            f"({len(pairs)} RGB frames with depth, time offset {time_offset} s)"
+        )
     if max_frames is not None:
         chosen = chosen[:max_frames]
 
@@ -374,11 +449,13 @@ def load_tum(
             )
         if undist is None:
             src_h, src_w = depth.shape
-            undist = _Undistorter(k, dist, src_w, src_h)
-            out_k = k.scaled(w / src_w, h / src_h)
+            k_src = calibration_at_size(k, calibrated_size, (src_w, src_h), rgb_path)
+            undist = _Undistorter(k_src, dist, src_w, src_h)
+            out_k = k_src.scaled(w / src_w, h / src_h)
         elif depth.shape != (src_h, src_w):
             raise DataError(
-                f"frame size {depth.shape[1]}x{depth.shape[0]} differs from the first frame's: {dep_path}"
+                f"frame size {depth.shape[1]}x{depth.shape[0]} differs from the first frame's "
+                f"{src_w}x{src_h}: {dep_path}"
             )
         image = resize_color(undist.image(image, rgb_path), w, h)
         depth_r, index, found = resize_depth(undist.nearest(depth, dep_path), w, h)

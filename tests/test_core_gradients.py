@@ -1,0 +1,211 @@
+"""Research use: jax.grad through the depth extraction, checked against finite differences, and every
+public entry point under an outer jax.jit / jax.vmap / jax.grad with closed-over constants.
+
+The solvers and regularisers are those the library offers (``typing.get_args`` of its Literals). The
+gradients need a well-posed optimum: each ray is a discretised Gaussian in depth, near enough (0.4-0.9 m,
+where the bins are closer than the KDE bandwidth) that its KDE is unimodal, so a small change of the
+volume moves the optimum smoothly. Solver tolerances are tightened so that the finite differences
+measure the optimum, not the stopping rule.
+"""
+
+from __future__ import annotations
+
+import typing
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fusion_jax as fj
+from fusion_jax._extraction import Regulariser, Solver
+
+SOLVERS = typing.get_args(Solver)
+REGULARISERS = typing.get_args(Regulariser)
+H, W = 12, 16
+CFG = fj.FusionConfig(
+    width=W,
+    height=H,
+    solver_rtol=1e-7,
+    solver_atol=1e-7,
+    solver_max_steps=300,
+    lambda_normal=1e3,
+    lambda_tv=1e-2,
+)
+K = fj.Intrinsics(14.0, 14.0, 7.5, 5.5)
+_RNG = np.random.default_rng(0)
+PATTERN = jnp.asarray(_RNG.uniform(-1, 1, (H, W)).astype(np.float32))
+WEIGHTS = jnp.asarray(_RNG.uniform(0, 1, (H, W)).astype(np.float32))
+_U = fj.uniform_prior(CFG)
+NORMALS, BOUNDARIES = _U.normals, _U.boundaries
+
+
+def volume_logits(a):
+    """Rays centred at 0.65 + 0.15 a pattern metres, std 0.08 m: logits, smooth in a (finite everywhere)."""
+    mean = 0.65 + 0.15 * a * PATTERN
+    return -((fj.bin_depths(CFG) - mean[..., None]) ** 2) / (2 * 0.08**2)
+
+
+def volume(a):
+    return jax.nn.softmax(volume_logits(a), axis=-1)
+
+
+def _fd_check(f, a, eps, *, rel=0.05, abs_=1e-4, min_fd=1e-3):
+    """jax.grad of f against a central difference; f and its gradient are compiled once each."""
+    g = float(jax.jit(jax.grad(f))(a))
+    f_jit = jax.jit(f)
+    fd = float((f_jit(a + eps) - f_jit(a - eps)) / (2 * eps))
+    assert np.isfinite(g)
+    assert abs(fd) > min_fd  # the check has something to see
+    assert g == pytest.approx(fd, rel=rel, abs=abs_), (g, fd)
+
+
+@pytest.mark.parametrize("regulariser", REGULARISERS)
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_grad_through_extraction_matches_finite_differences(solver, regulariser):
+    # gd stops after a fixed number of steps, so its result depends on the start: the expected depth
+    # (smooth in a; the argmax start jumps between bins). The converged solvers start at the argmax.
+    init = "expected" if solver in ("gd", "none") else "argmax"
+
+    def loss(a):
+        e = fj.extract_depth(
+            volume(a), NORMALS, BOUNDARIES, K, CFG, regulariser=regulariser, solver=solver, init=init
+        )
+        return jnp.sum(WEIGHTS * e.depth) / (H * W)
+
+    _fd_check(loss, 0.3, 0.01 if solver in ("gd", "none") else 0.05)
+
+
+def test_grad_at_the_paper_weight_and_default_solver():
+    """The default extraction (StencilNewton, normal term) at the paper's lambda = 1e7 on a 96x128 image:
+    the implicit adjoint's multigrid-preconditioned CG converges where lineax.CG ran out of steps."""
+    cfg = fj.FusionConfig(width=128, height=96)
+    k = fj.Intrinsics(110.0, 110.0, 63.5, 47.5)
+    u = fj.uniform_prior(cfg)
+    pattern = jax.image.resize(PATTERN, (96, 128), "linear")
+
+    def f(a):
+        d = fj.bin_depths(cfg)
+        p = jax.nn.softmax(-((d - (1.5 + 0.2 * a * pattern)[..., None]) ** 2) / (2 * 0.2**2), axis=-1)
+        return jnp.mean(fj.extract_depth(p, u.normals, u.boundaries, k, cfg).depth)
+
+    g = jax.jit(jax.grad(f))(0.3)
+    assert np.isfinite(float(g)) and float(g) != 0.0
+
+
+def _scene():
+    """A textured keyframe and a reference frame to its side, both of a fronto-parallel plane at 0.6 m."""
+    rng = np.random.default_rng(1)
+    tex = jax.image.resize(
+        jnp.asarray(rng.uniform(size=(6, 8, 3)).astype(np.float32)), (H, W + 4, 3), "cubic"
+    )
+    keyframe, reference = tex[:, 2 : W + 2], tex[:, 1 : W + 1]  # 1 px shift: fx * 0.05 / 0.6 ~ 1.2 px
+    pose = np.eye(4)
+    pose[0, 3] = 0.6 / 14.0  # exactly 1 px at 0.6 m
+    return keyframe, reference, pose
+
+
+def test_grad_wrt_pose_and_prior_logits_through_mapper_and_extract():
+    keyframe, reference, pose = _scene()
+    logits = volume_logits(0.0)
+
+    def f(tx, scale):
+        prior = fj.Prior(jax.nn.softmax(scale * logits, axis=-1), NORMALS, BOUNDARIES)
+        state = fj.init_keyframe(keyframe, np.eye(4), prior, CFG)
+        state = fj.add_frame(state, reference, jnp.asarray(pose).at[0, 3].set(tx), K, CFG)
+        return jnp.sum(WEIGHTS * fj.extract(state, K, CFG).depth) / (H * W)
+
+    tx, scale = float(pose[0, 3]), 1.0
+    g_tx, g_scale = (float(v) for v in jax.jit(jax.grad(f, argnums=(0, 1)))(tx, scale))
+    f_jit = jax.jit(f)
+    for i, (g, h) in enumerate(((g_tx, 1e-3), (g_scale, 2e-2))):
+        args_p, args_m = [tx, scale], [tx, scale]
+        args_p[i] += h
+        args_m[i] -= h
+        fd = float((f_jit(*args_p) - f_jit(*args_m)) / (2 * h))
+        assert np.isfinite(g) and abs(fd) > 1e-4
+        assert g == pytest.approx(fd, rel=0.1, abs=1e-4), (i, g, fd)
+
+
+def test_grad_wrt_network_parameters_through_extract():
+    """A network's logits added to a unimodal volume (so the optimum is unique): d loss / d params along a
+    random direction, through the prior, the fusion and the default extraction."""
+    from fusion_jax.network import DepthPriorNet
+
+    model = DepthPriorNet(backbone="tiny", num_bins=64, bottleneck_features=8, decoder_features=(8, 8, 8))
+    image = jnp.asarray(np.random.default_rng(2).uniform(size=(1, H, W, 3)).astype(np.float32))
+    variables = model.init(jax.random.key(0), image, train=False)
+    rng = np.random.default_rng(3)
+    direction = jax.tree.map(lambda x: jnp.asarray(rng.normal(size=x.shape), x.dtype), variables["params"])
+    base = volume_logits(0.0)
+
+    def f(t):
+        params = jax.tree.map(lambda p, d: p + t * d, variables["params"], direction)
+        out = model.apply({**variables, "params": params}, image, train=False)
+        p = jax.nn.softmax(base + out["logits"][0], axis=-1)
+        n, b = out["normals"][0], jax.nn.sigmoid(out["boundary_logits"][0])
+        state = fj.init_keyframe(image[0], np.eye(4), fj.Prior(p, n, b), CFG)
+        return jnp.sum(WEIGHTS * fj.extract(state, K, CFG).depth) / (H * W)
+
+    _fd_check(f, 0.0, 0.05, rel=0.1, abs_=1e-5, min_fd=1e-5)
+
+
+# --- every public entry point under outer transformations, with closed-over constants --------------
+
+MODES = ("eager", "jit", "vmap")
+
+
+@pytest.fixture(scope="module")
+def fused_state():
+    keyframe, reference, pose = _scene()
+    prior = fj.Prior(volume(0.0), NORMALS, BOUNDARIES)
+    return fj.add_frame(fj.init_keyframe(keyframe, np.eye(4), prior, CFG), reference, pose, K, CFG)
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("regulariser", REGULARISERS)
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_extract_under_transformations(fused_state, solver, regulariser, mode):
+    run = lambda: fj.extract(fused_state, K, CFG, regulariser, "argmax", solver)  # noqa: E731
+    eager = run()
+    if mode == "eager":
+        out = eager.depth
+    elif mode == "jit":
+        out = jax.jit(lambda: run().depth)()  # nothing but closed-over constants
+    else:
+        probs = jnp.stack([fused_state.probabilities, fused_state.probabilities])
+        out = jax.vmap(
+            lambda p: (
+                fj.extract_depth(p, NORMALS, BOUNDARIES, K, CFG, regulariser=regulariser, solver=solver).depth
+            )
+        )(probs)[1]
+    out = np.asarray(out)
+    assert out.shape == (H, W) and np.all(np.isfinite(out))
+    np.testing.assert_allclose(out, np.asarray(eager.depth), rtol=2e-3, atol=2e-3)
+
+
+@pytest.mark.parametrize("mode", MODES + ("grad",))
+def test_mapper_entry_points_under_transformations(mode):
+    keyframe, reference, pose = _scene()
+    prior = fj.Prior(volume(0.0), NORMALS, BOUNDARIES)
+
+    def pipeline(tx):
+        p = jnp.asarray(pose).at[0, 3].set(tx)
+        s = fj.init_keyframe(keyframe, np.eye(4), prior, CFG)
+        s = fj.add_frame(s, reference, p, K, CFG)
+        new = fj.init_keyframe(reference, p, prior, CFG, previous=s, intrinsics=K)
+        return fj.inlier_fraction(s, reference, p, K, CFG), jnp.sum(new.probabilities * fj.bin_depths(CFG))
+
+    tx = float(pose[0, 3])
+    want = [float(v) for v in pipeline(tx)]
+    if mode == "eager":
+        got = pipeline(tx)
+    elif mode == "jit":
+        got = jax.jit(lambda: pipeline(tx))()
+    elif mode == "vmap":
+        got = [v[0] for v in jax.vmap(pipeline)(jnp.asarray([tx, tx]))]
+    else:
+        g = jax.grad(lambda t: pipeline(t)[1])(tx)
+        assert np.isfinite(float(g))
+        return
+    np.testing.assert_allclose([float(v) for v in got], want, rtol=1e-4)

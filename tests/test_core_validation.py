@@ -1,0 +1,185 @@
+"""Validation at the public API boundary: one ValueError naming the argument, and no NaN in a volume.
+
+Concrete (eager) arguments are checked; under a transformation the checks cannot see values, so the
+numerics themselves keep a volume a distribution (a NaN pixel is left out of the normalisation).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import jaxlie
+import numpy as np
+import pytest
+
+import fusion_jax as fj
+
+CFG = fj.FusionConfig(width=16, height=12)
+K = fj.Intrinsics(14.0, 14.0, 7.5, 5.5)
+IMG = np.random.default_rng(0).uniform(size=(12, 16, 3)).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def state():
+    return fj.init_keyframe(IMG, np.eye(4), fj.uniform_prior(CFG), CFG)
+
+
+def _with(array, index, value):
+    out = np.array(array)
+    out[index] = value
+    return out
+
+
+def _pose(fn):
+    m = np.eye(4)
+    fn(m)
+    return m
+
+
+UNIFORM = fj.uniform_prior(CFG)
+BAD_CALLS = {
+    "image NaN pixel": (lambda s: fj.add_frame(s, _with(IMG, (3, 4, 1), np.nan), np.eye(4), K, CFG), "image"),
+    "image inf pixel": (
+        lambda s: fj.init_keyframe(_with(IMG, (0, 0, 0), np.inf), np.eye(4), UNIFORM, CFG),
+        "image: contains non-finite",
+    ),
+    "image wrong size": (lambda s: fj.add_frame(s, IMG[:, :8], np.eye(4), K, CFG), "image: got shape"),
+    "pose R scaled by 2": (
+        lambda s: fj.add_frame(
+            s, IMG, _pose(lambda m: m.__setitem__((slice(0, 3), slice(0, 3)), 2 * np.eye(3))), K, CFG
+        ),
+        "world_from_camera: not a rigid transform",
+    ),
+    "pose last row 0 0 0 2": (
+        lambda s: fj.add_frame(s, IMG, _pose(lambda m: m.__setitem__((3, 3), 2.0)), K, CFG),
+        "world_from_camera: last row must be 0 0 0 1",
+    ),
+    "pose reflection": (
+        lambda s: fj.add_frame(s, IMG, np.diag([1.0, 1.0, -1.0, 1.0]), K, CFG),
+        "det R = -1",
+    ),
+    "pose NaN": (lambda s: fj.add_frame(s, IMG, _with(np.eye(4), (0, 3), np.nan), K, CFG), "non-finite"),
+    "SE3 quaternion norm 1e-8": (
+        lambda s: fj.add_frame(s, IMG, jaxlie.SE3(jnp.array([1e-8, 0, 0, 0, 0, 0, 0.0])), K, CFG),
+        "quaternion norm is 1e-08",
+    ),
+    "Intrinsics fx NaN": (lambda s: fj.Intrinsics(np.nan, 14.0, 7.5, 5.5), "Intrinsics.fx must be finite"),
+    "Intrinsics fx 0": (lambda s: fj.Intrinsics(0.0, 14.0, 7.5, 5.5), "Intrinsics.fx must be > 0"),
+    "Intrinsics fy negative": (lambda s: fj.Intrinsics(14.0, -1.0, 7.5, 5.5), "Intrinsics.fy must be > 0"),
+    "Intrinsics cx inf": (lambda s: fj.Intrinsics(14.0, 14.0, np.inf, 5.5), "Intrinsics.cx must be finite"),
+    "prior NaN probability": (
+        lambda s: fj.Prior(
+            _with(UNIFORM.probabilities, (0, 0, 0), np.nan), UNIFORM.normals, UNIFORM.boundaries
+        ),
+        "prior.probabilities: contains non-finite",
+    ),
+    "prior negative probability": (
+        lambda s: fj.Prior(
+            _with(UNIFORM.probabilities, (0, 0, 0), -0.1), UNIFORM.normals, UNIFORM.boundaries
+        ),
+        "prior.probabilities: has negative values",
+    ),
+    "prior all-zero ray": (
+        lambda s: fj.Prior(_with(UNIFORM.probabilities, (2, 3), 0.0), UNIFORM.normals, UNIFORM.boundaries),
+        "1 rays sum to 0 (e.g. pixel x=3, y=2)",
+    ),
+    "prior NaN normals": (
+        lambda s: fj.Prior(
+            UNIFORM.probabilities, _with(UNIFORM.normals, (1, 1, 0), np.nan), UNIFORM.boundaries
+        ),
+        "prior.normals: contains non-finite",
+    ),
+    "state of another config": (
+        lambda s: fj.add_frame(
+            s, np.zeros((24, 32, 3), np.float32), np.eye(4), K, fj.FusionConfig(width=32, height=24)
+        ),
+        "state: its volume is (12, 16, 64)",
+    ),
+    "extract with another config": (
+        lambda s: fj.extract(s, K, fj.FusionConfig(width=32, height=24)),
+        "but the config is for (24, 32, 64)",
+    ),
+    "previous of another config": (
+        lambda s: fj.init_keyframe(
+            np.zeros((24, 32, 3), np.float32),
+            np.eye(4),
+            fj.uniform_prior(fj.FusionConfig(width=32, height=24)),
+            fj.FusionConfig(width=32, height=24),
+            previous=s,
+            intrinsics=K,
+        ),
+        "previous: its volume",
+    ),
+    "extract_depth NaN volume": (
+        lambda s: fj.extract_depth(
+            _with(s.probabilities, (0, 0, 0), np.nan), UNIFORM.normals, UNIFORM.boundaries, K, CFG
+        ),
+        "probabilities: contains non-finite",
+    ),
+    "intrinsics not an Intrinsics": (lambda s: fj.add_frame(s, IMG, np.eye(4), np.eye(3), CFG), "intrinsics"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_CALLS))
+def test_bad_input_is_one_value_error_naming_it(case, state):
+    call, needle = BAD_CALLS[case]
+    # A wrong type is a TypeError under the suite's runtime type checking (jaxtyping + beartype), which
+    # names the parameter over several lines; our own checks raise one-line ValueErrors.
+    with pytest.raises((ValueError, TypeError)) as e:
+        call(state)
+    message = str(e.value)
+    assert needle in message, message
+    if isinstance(e.value, ValueError):
+        assert "\n" not in message
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("lambda_normal", float("nan")),
+        ("lambda_normal", -1.0),
+        ("lambda_tv", float("inf")),
+        ("kde_sigma", 0.0),
+        ("photometric_temperature", float("nan")),
+        ("probability_floor", -1e-12),
+        ("boundary_threshold", 1.5),
+        ("keyframe_inlier_fraction", -0.1),
+        ("inlier_ssd", float("nan")),
+        ("solver_rtol", 0.0),
+        ("num_bins", 64.0),
+        ("gd_steps", -1),
+        ("lambda_normal", True),
+    ],
+)
+def test_config_weights_must_be_finite_and_non_negative(field, value):
+    # A wrong type may be refused by the suite's runtime type checking (beartype) before our own check.
+    with pytest.raises((ValueError, TypeError), match=field):
+        fj.FusionConfig(**{field: value})
+
+
+def test_rigid_pose_tolerance_admits_rounded_poses(state):
+    # A rotation written with 6 decimals (as TUM files are) is rigid enough.
+    a = np.deg2rad(10.0)
+    m = np.eye(4)
+    m[:3, :3] = np.round([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]], 6)
+    assert np.all(np.isfinite(np.asarray(fj.add_frame(state, IMG, m, K, CFG).probabilities)))
+
+
+def test_nan_pixel_under_jit_leaves_the_volume_a_distribution(state):
+    # Under jit the eager check cannot see values: the normalisation leaves the pixel out instead.
+    bad = _with(IMG, (3, 4, 1), np.nan)
+    pose = _pose(lambda m: m.__setitem__((0, 3), -0.05))
+    p = jax.jit(lambda image: fj.add_frame(state, image, pose, K, CFG).probabilities)(bad)
+    p = np.asarray(p)
+    assert np.all(np.isfinite(p)) and np.allclose(p.sum(-1), 1.0, atol=1e-5)
+    clean = np.asarray(fj.add_frame(state, _with(IMG, (3, 4, 1), IMG.mean()), pose, K, CFG).probabilities)
+    # Pixels whose 3x3 patches never see the bad pixel are nearly unchanged (the mean/std shift a little).
+    assert np.abs(p - clean)[8:, 10:].max() < 0.05
+
+
+def test_nan_likelihood_is_no_information():
+    p = jnp.full((2, 3, 4), 0.25)
+    out = fj.fuse_log_likelihood(
+        p, jnp.full((2, 3, 4), jnp.nan), fj.FusionConfig(num_bins=4, width=3, height=2)
+    )
+    np.testing.assert_allclose(np.asarray(out), 0.25, atol=1e-6)
