@@ -8,7 +8,20 @@ Bad input raises ``DataError`` with a one-line message naming the file or value.
 
 from ._atomic import atomic_dir
 from ._download import TUM_SEQUENCES, TumSequence, resolve_tum_sequence
+from ._dvmvs import Fit, load_dvmvs, read_pose_lines
 from ._frame import DataError, Frame, Sequence
+from ._posed import (
+    POSE_FORMATS,
+    ColmapCamera,
+    PosedImages,
+    list_images,
+    load_posed_images,
+    read_colmap_cameras,
+    read_colmap_images,
+    read_colmap_model,
+    read_intrinsics,
+    read_tum_trajectory,
+)
 from ._scannet import load_scannet
 from ._sevenscenes import load_sevenscenes
 from ._synthetic import DEFAULT_EVAL_SEED, write_synthetic_sequence
@@ -24,6 +37,19 @@ from ._tum import (
 )
 
 __all__ = [
+    "POSE_FORMATS",
+    "ColmapCamera",
+    "Fit",
+    "PosedImages",
+    "list_images",
+    "load_dvmvs",
+    "load_posed_images",
+    "read_colmap_cameras",
+    "read_colmap_images",
+    "read_colmap_model",
+    "read_intrinsics",
+    "read_pose_lines",
+    "read_tum_trajectory",
     "DEFAULT_EVAL_SEED",
     "TUM_CALIBRATIONS",
     "TUM_SEQUENCES",
