@@ -8,7 +8,7 @@ TUM_ROOT ?= data/tum
 FRAMES ?=
 ARGS ?=
 
-.PHONY: install test bench eval train lint clean
+.PHONY: install test bench eval train reconstruct lint clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -29,6 +29,9 @@ eval: $(STAMP)
 
 train: $(STAMP)
 	$(BIN)/python -m train $(ARGS)
+
+reconstruct: $(STAMP)
+	$(BIN)/fusion-jax reconstruct $(ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check fusion_jax train eval tests

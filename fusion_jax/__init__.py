@@ -43,6 +43,7 @@ from ._photometric import (
     warp_coordinates,
 )
 from ._prior import Prior, constant_prior, uniform_prior
+from ._reconstruct import KeyframeDepth, Reconstruction, point_cloud, reconstruct
 from ._regularisers import normal_cost, normal_cost_hessian, normal_residuals, tv_cost, tv_cost_majoriser
 from ._stencil import Multigrid, Stencil, solve_stencil
 from ._uncertainty import depth_std, entropy
@@ -52,9 +53,11 @@ __all__ = [
     "Extraction",
     "FusionConfig",
     "Intrinsics",
+    "KeyframeDepth",
     "KeyframeState",
     "Multigrid",
     "Prior",
+    "Reconstruction",
     "Stencil",
     "StencilNewton",
     "add_frame",
@@ -93,7 +96,9 @@ __all__ = [
     "photometric_cost_volume",
     "photometric_log_likelihood",
     "photometric_logits",
+    "point_cloud",
     "pose_from_matrix",
+    "reconstruct",
     "relative_pose",
     "solve_stencil",
     "tv_cost",

@@ -1,0 +1,197 @@
+"""``reconstruct``: keyframe depth and uncertainty maps of a posed image sequence, and their point cloud.
+
+Arrays in, arrays out (file formats live in ``fusion_jax.data`` and the CLI in ``fusion_jax.cli``). The
+loop is the evaluation's keyframe policy without ground truth:
+
+    frame 0 starts a keyframe: the volume is the prior of its image;
+    the first frame after a keyframe is always fused (``add_frame``);
+    later frames are fused while ``inlier_fraction >= config.keyframe_inlier_fraction``; below it the
+    current keyframe is finished and the frame starts a new one, prior x the old volume warped into it.
+
+A finished keyframe (one that fused at least one frame; a last keyframe with none is left out) gives
+
+    depth_i = ``extract`` of its volume (the regularised KDE minimum), metres in [min_depth, max_depth]
+    std_i   = sqrt(sum_k p_ik (d_k - mean_i)^2)  (``depth_std`` of the fused volume), metres
+
+Point cloud: each kept pixel X_w = T_wc (depth K^-1 [u, v, 1]) with the keyframe image's colour and
+confidence = 1 / (1 + std) (1 for a certain pixel, 1/2 at std = 1 m). A pixel is kept when
+std <= max_std and its depth is strictly inside the bin range (a depth clipped to the range is no
+measurement). The cloud is the union of every keyframe's points (no merging of overlaps).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Bool, Float, UInt8
+from tqdm import tqdm
+
+from ._camera import Intrinsics
+from ._config import FusionConfig
+from ._extraction import Init, Regulariser, Solver
+from ._mapper import add_frame, extract, init_keyframe, inlier_fraction, needs_new_keyframe
+from ._prior import Prior
+from ._uncertainty import depth_std
+
+PriorFn = Callable[[Float[np.ndarray, "H W 3"]], Prior]
+
+
+@dataclasses.dataclass(frozen=True)
+class KeyframeDepth:
+    """One keyframe's result: its frame index, depth and std maps (metres), frames fused, convergence."""
+
+    index: int
+    depth: Float[np.ndarray, "H W"]
+    std: Float[np.ndarray, "H W"]
+    converged: bool
+    frames_fused: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Reconstruction:
+    """Every finished keyframe, the number of frames read, the config and prior used."""
+
+    keyframes: list[KeyframeDepth]
+    frames: int
+    config: FusionConfig
+    prior: str
+
+
+def shipped_network_prior(config: FusionConfig | None = None) -> tuple[PriorFn, FusionConfig]:
+    """The shipped network as a prior function, and ``config`` (default: FusionConfig()) with its λ.
+
+    The normal-term weight calibrated for the network (``python -m train.calibrate``) replaces the
+    config's when ``config`` is None; a given config is kept as it is, but must share its bins.
+    """
+    from .network import PriorNetwork
+
+    net = PriorNetwork.from_checkpoint()
+    if config is None:
+        config = FusionConfig()
+        if "lambda_normal" in net.metadata:
+            config = dataclasses.replace(config, lambda_normal=float(net.metadata["lambda_normal"]))
+    net.check_config(config)
+    return net.predict, config
+
+
+def _poses(poses, n: int) -> np.ndarray:
+    arr = np.asarray(poses, dtype=np.float64)
+    if arr.shape != (n, 4, 4) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"poses: got shape {arr.shape}, need ({n}, 4, 4) finite camera-to-world matrices")
+    return arr
+
+
+def reconstruct(
+    images: Float[np.ndarray, "N H W 3"] | Sequence[Float[np.ndarray, "H W 3"]],
+    poses: Float[np.ndarray, "N 4 4"],
+    intrinsics: Intrinsics,
+    prior: PriorFn | None = None,
+    config: FusionConfig | None = None,
+    *,
+    regulariser: Regulariser = "normals",
+    init: Init = "argmax",
+    solver: Solver = "newton",
+    progress: bool = False,
+) -> Reconstruction:
+    """Keyframe depth and std maps of N posed images (see the module docstring).
+
+    images: (N, H, W, 3) float RGB in [0, 1] (or a list of (H, W, 3)) at ``config``'s resolution;
+    poses: (N, 4, 4) camera-to-world; intrinsics: of those images; prior: image -> ``Prior`` (None:
+    the shipped network, see ``shipped_network_prior``); config: None is FusionConfig() (with the
+    network's calibrated λ when ``prior`` is None). ``regulariser`` / ``init`` / ``solver`` go to
+    ``extract``. Needs at least 2 images.
+    """
+    name = "custom"
+    if prior is None:
+        prior, config = shipped_network_prior(config)
+        name = "network"
+    config = FusionConfig() if config is None else config
+    n = len(images)
+    if n < 2:
+        raise ValueError(f"images: need at least 2, got {n}")
+    poses = _poses(poses, n)
+    keyframes: list[KeyframeDepth] = []
+    state, index = None, 0
+
+    def finish():
+        e = extract(state, intrinsics, config, regulariser, init, solver)
+        keyframes.append(
+            KeyframeDepth(
+                index=index,
+                depth=np.asarray(e.depth, np.float32),
+                std=np.asarray(depth_std(state.probabilities, config), np.float32),
+                converged=bool(e.converged),
+                frames_fused=int(state.frames_fused),
+            )
+        )
+
+    for i in tqdm(range(n), desc="frames", unit="frame", disable=not progress):
+        image = jnp.asarray(images[i], jnp.float32)
+        if state is None:
+            state, index = init_keyframe(image, poses[i], prior(image), config), i
+            continue
+        if int(state.frames_fused) >= 1:
+            fraction = inlier_fraction(state, image, poses[i], intrinsics, config)
+            if needs_new_keyframe(fraction, config):
+                finish()
+                state = init_keyframe(
+                    image, poses[i], prior(image), config, previous=state, intrinsics=intrinsics
+                )
+                index = i
+                continue
+        state = add_frame(state, image, poses[i], intrinsics, config)
+    if int(state.frames_fused) >= 1:
+        finish()
+    return Reconstruction(keyframes, n, config, name)
+
+
+def keep_mask(keyframe: KeyframeDepth, config: FusionConfig, max_std: float) -> Bool[np.ndarray, "H W"]:
+    """Pixels that go into the cloud: std <= max_std, depth strictly inside (min_depth, max_depth)."""
+    d = keyframe.depth
+    lo, hi = config.min_depth * (1 + 1e-4), config.max_depth * (1 - 1e-4)
+    return np.isfinite(d) & (d > lo) & (d < hi) & (keyframe.std <= max_std)
+
+
+def point_cloud(
+    reconstruction: Reconstruction,
+    images: Float[np.ndarray, "N H W 3"] | Sequence[Float[np.ndarray, "H W 3"]],
+    poses: Float[np.ndarray, "N 4 4"],
+    intrinsics: Intrinsics,
+    *,
+    max_std: float = float("inf"),
+) -> tuple[Float[np.ndarray, "P 3"], UInt8[np.ndarray, "P 3"], Float[np.ndarray, " P"]]:
+    """World points, RGB (uint8) and confidence 1 / (1 + std) of every kept keyframe pixel."""
+    poses = _poses(poses, len(images))
+    config = reconstruction.config
+    fx, fy, cx, cy = (float(v) for v in (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy))
+    v, u = np.mgrid[0 : config.height, 0 : config.width].astype(np.float64)
+    xyz, rgb, conf = [], [], []
+    for kf in reconstruction.keyframes:
+        m = keep_mask(kf, config, max_std)
+        d = kf.depth[m].astype(np.float64)
+        cam = np.stack([(u[m] - cx) / fx * d, (v[m] - cy) / fy * d, d], axis=-1)
+        pose = poses[kf.index]
+        xyz.append(cam @ pose[:3, :3].T + pose[:3, 3])
+        colour = np.asarray(images[kf.index], np.float32)[m]
+        rgb.append(np.clip(np.round(colour * 255.0), 0, 255).astype(np.uint8))
+        conf.append(1.0 / (1.0 + kf.std[m]))
+    if not xyz:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0, np.float32)
+    return (
+        np.concatenate(xyz).astype(np.float32),
+        np.concatenate(rgb),
+        np.concatenate(conf).astype(np.float32),
+    )
+
+
+__all__ = [
+    "KeyframeDepth",
+    "Reconstruction",
+    "keep_mask",
+    "point_cloud",
+    "reconstruct",
+    "shipped_network_prior",
+]
