@@ -128,21 +128,23 @@ def reconstruct(
             )
         )
 
-    for i in tqdm(range(n), desc="frames", unit="frame", disable=not progress):
-        image = jnp.asarray(images[i], jnp.float32)
-        if state is None:
-            state, index = init_keyframe(image, poses[i], prior(image), config), i
-            continue
-        if int(state.frames_fused) >= 1:
-            fraction = inlier_fraction(state, image, poses[i], intrinsics, config)
-            if needs_new_keyframe(fraction, config):
-                finish()
-                state = init_keyframe(
-                    image, poses[i], prior(image), config, previous=state, intrinsics=intrinsics
-                )
-                index = i
+    with tqdm(total=n, desc="frames", unit="frame", disable=not progress) as bar:  # closed on Ctrl-C too
+        for i in range(n):
+            bar.update(1)
+            image = jnp.asarray(images[i], jnp.float32)
+            if state is None:
+                state, index = init_keyframe(image, poses[i], prior(image), config), i
                 continue
-        state = add_frame(state, image, poses[i], intrinsics, config)
+            if int(state.frames_fused) >= 1:
+                fraction = inlier_fraction(state, image, poses[i], intrinsics, config)
+                if needs_new_keyframe(fraction, config):
+                    finish()
+                    state = init_keyframe(
+                        image, poses[i], prior(image), config, previous=state, intrinsics=intrinsics
+                    )
+                    index = i
+                    continue
+            state = add_frame(state, image, poses[i], intrinsics, config)
     if int(state.frames_fused) >= 1:
         finish()
     return Reconstruction(keyframes, n, config, name)

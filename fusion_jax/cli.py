@@ -31,7 +31,7 @@ from ._reconstruct import keep_mask, point_cloud, reconstruct, shipped_network_p
 from .data import POSE_FORMATS, DataError, atomic_dir, load_posed_images
 from .data._ply import write_ply
 
-DEFAULT_MAX_STD = 0.5  # metres
+DEFAULT_MAX_STD = 0.3  # metres: keeps ~70 % of the HoloLens keyframe pixels (eval.score_reconstruction)
 
 
 def _resolution(text: str) -> tuple[int, int]:
@@ -201,7 +201,8 @@ def run_reconstruct(args) -> int:
         config=config,
         skip_unposed=args.skip_unposed,
         max_frames=args.max_frames,
-        progress=not args.no_progress,
+        # Only on a terminal (tqdm clears it there): a captured stderr holds just the error line.
+        progress=not args.no_progress and sys.stderr.isatty(),
     )
     if len(posed) < 2:
         raise DataError(f"{images}: need at least 2 posed images, got {len(posed)}")
@@ -302,7 +303,8 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"error: interrupted; {out} unchanged", file=sys.stderr)
+        lead = "" if args.no_progress else "\n"  # off the progress bar's line
+        print(f"{lead}error: interrupted; {out} unchanged", file=sys.stderr)
         return 130
 
 
