@@ -86,7 +86,11 @@ def build_parser() -> argparse.ArgumentParser:
     for name in ("fx", "fy", "cx", "cy"):
         r.add_argument(f"--{name}", type=float, default=None, help=f"{name} in pixels of the original images")
     r.add_argument(
-        "--distortion", type=float, nargs="+", default=None, help="OpenCV k1 k2 p1 p2 [k3]: undistort first"
+        "--distortion",
+        type=float,
+        nargs="+",
+        default=None,
+        help="OpenCV k1 k2 p1 p2 [k3 [k4 k5 k6]]: undistort first",
     )
     r.add_argument(
         "--world-to-camera", action="store_true", help="--format matrices holds world-to-camera matrices"

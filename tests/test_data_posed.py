@@ -214,10 +214,21 @@ def test_colmap_opencv_is_undistorted(tmp_path):
         cv2.cvtColor(cv2.imread(str(tmp_path / "images" / "a.png")), cv2.COLOR_BGR2RGB).astype(np.float32)
         / 255
     )
-    maps = cv2.initUndistortRectifyMap(km, np.array(dist + [0.0]), None, km, (100, 60), cv2.CV_32FC1)
+    maps = cv2.initUndistortRectifyMap(km, np.array(dist), None, km, (100, 60), cv2.CV_32FC1)
     want = cv2.remap(raw, *maps, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 10:90]
     np.testing.assert_allclose(p.images[0], want, atol=1e-5)
-    assert p.distortion.tolist() == dist + [0.0]
+    assert p.distortion.tolist() == dist + [0.0] * 4
+    full = write_colmap(
+        tmp_path / "f",
+        names,
+        poses,
+        "1 FULL_OPENCV 100 60 80 78 50 30 " + " ".join(map(str, dist)) + " 0.01 0 0 0",
+    )
+    q = load_posed_images(
+        tmp_path / "images", full, format="colmap", config=fj.FusionConfig(width=80, height=60)
+    )
+    assert q.distortion.tolist() == dist + [0.01, 0.0, 0.0, 0.0]
+    assert np.abs(q.images[0] - p.images[0]).max() > 1e-3
 
 
 def test_colmap_unregistered_image_is_an_error_unless_skipped(tmp_path):
@@ -333,8 +344,8 @@ def test_unreadable_image_mixed_sizes_unknown_format(tmp_path):
 def test_colmap_model_errors(tmp_path):
     names = ["a.png", "b.png"]
     write_images(tmp_path / "images", names)
-    m = write_colmap(tmp_path / "m", names, trajectory(2), "1 FULL_OPENCV 100 60 1 2 3 4 5 6 7 8 9 10 11 12")
-    with pytest.raises(DataError, match=r"cameras\.txt:2: camera model FULL_OPENCV is not supported"):
+    m = write_colmap(tmp_path / "m", names, trajectory(2), "1 FOV 100 60 80 78 50 30 0.9")
+    with pytest.raises(DataError, match=r"cameras\.txt:2: camera model FOV is not supported"):
         load_posed_images(tmp_path / "images", m, format="colmap", config=SMALL)
     m = write_colmap(tmp_path / "m", names, trajectory(2), "1 PINHOLE 200 120 80 78 50 30")
     with pytest.raises(DataError, match=r"a\.png is 100x60 but its COLMAP camera is 200x120"):

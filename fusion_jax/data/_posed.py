@@ -13,9 +13,9 @@ R^T R = I, det R = 1, last row 0 0 0 1, within 1e-3; errors name the file and li
   ``images.txt`` holds world-to-camera poses ``QW QX QY QZ TX TY TZ`` (Hamilton, scalar first), so the
   camera-to-world pose is [R^T | -R^T t]. Images are matched by ``NAME`` (the path relative to the
   image folder, or else the file name). Intrinsics come from ``cameras.txt``: ``SIMPLE_PINHOLE``,
-  ``PINHOLE``, and ``SIMPLE_RADIAL``, ``RADIAL``, ``OPENCV``, which are undistorted with OpenCV before
-  the crop (new camera matrix = K). COLMAP puts the centre of the top-left pixel at (0.5, 0.5), this
-  library at (0, 0), so cx = cx_colmap - 0.5 and cy = cy_colmap - 0.5.
+  ``PINHOLE``, and ``SIMPLE_RADIAL``, ``RADIAL``, ``OPENCV``, ``FULL_OPENCV``, which are undistorted with
+  OpenCV before the crop (new camera matrix = K). COLMAP puts the centre of the top-left pixel at
+  (0.5, 0.5), this library at (0, 0), so cx = cx_colmap - 0.5 and cy = cy_colmap - 0.5.
 - ``matrices``: one flattened row-major 4x4 camera-to-world matrix per line, in sorted file-name order
   (``world_to_camera=True`` for the other convention); the counts must match.
 - ``dvmvs``: a DeepVideoMVS folder as a whole (``images/``, ``poses.txt`` as ``matrices``, ``K.txt``).
@@ -50,7 +50,9 @@ COLMAP_MODELS = {  # model -> parameter names
     "SIMPLE_RADIAL": ("f", "cx", "cy", "k1"),
     "RADIAL": ("f", "cx", "cy", "k1", "k2"),
     "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
+    "FULL_OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"),
 }
+DISTORTION = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")  # OpenCV's order
 
 _DEFAULT_CONFIG = FusionConfig()  # frozen, so one shared default is safe
 
@@ -141,11 +143,11 @@ class ColmapCamera:
     params: tuple[float, ...]
 
     def intrinsics(self) -> tuple[Intrinsics, np.ndarray]:
-        """(pinhole intrinsics in this library's pixel convention, OpenCV distortion k1 k2 p1 p2 k3)."""
+        """(pinhole intrinsics in this library's pixel convention, OpenCV distortion k1 k2 p1 p2 k3-k6)."""
         p = dict(zip(COLMAP_MODELS[self.model], self.params, strict=True))
         fx = p.get("fx", p.get("f"))
         fy = p.get("fy", p.get("f"))
-        dist = np.array([p.get("k1", 0.0), p.get("k2", 0.0), p.get("p1", 0.0), p.get("p2", 0.0), 0.0])
+        dist = np.array([p.get(name, 0.0) for name in DISTORTION])
         return Intrinsics(fx, fy, p["cx"] - 0.5, p["cy"] - 0.5), dist
 
 
@@ -318,7 +320,7 @@ def load_posed_images(
 
     ``intrinsics`` (an ``Intrinsics`` of the original images, or a K.txt path) is needed for ``tum`` and
     ``matrices`` and overrides the model's for ``colmap`` / ``dvmvs``; ``distortion`` (OpenCV k1 k2 p1 p2
-    [k3]) undistorts the images first. An image with no pose is an error unless ``skip_unposed``
+    [k3 [k4 k5 k6]]) undistorts the images first. An image with no pose is an error unless ``skip_unposed``
     (then it is dropped and counted). ``max_frames`` keeps the first N posed images.
     """
     if format not in POSE_FORMATS:
@@ -361,7 +363,7 @@ def load_posed_images(
     if max_frames is not None:
         chosen = chosen[:max_frames]
 
-    dist = np.zeros(5)
+    dist = np.zeros(8)
     if isinstance(intrinsics, str | Path):
         k = read_camera_matrix(intrinsics)
     elif intrinsics is not None:
@@ -374,9 +376,11 @@ def load_posed_images(
         raise DataError(f"--format {format} needs intrinsics: --intrinsics K.txt or --fx --fy --cx --cy")
     if distortion is not None:
         d = np.asarray(distortion, dtype=np.float64).ravel()
-        if d.size not in (4, 5) or not np.all(np.isfinite(d)):
-            raise DataError(f"distortion must be 4 or 5 finite numbers (k1 k2 p1 p2 [k3]), got {d.tolist()}")
-        dist = np.concatenate([d, np.zeros(5 - d.size)])
+        if d.size not in (4, 5, 8) or not np.all(np.isfinite(d)):
+            raise DataError(
+                f"distortion must be 4, 5 or 8 finite numbers (k1 k2 p1 p2 [k3 [k4 k5 k6]]), got {d.tolist()}"
+            )
+        dist = np.concatenate([d, np.zeros(8 - d.size)])
 
     fit = maps = None
     out = []
