@@ -379,3 +379,42 @@ def test_load_dvmvs_hololens_reprojects(shared_data):
     warped = cv2.remap(gb, uu, vv, cv2.INTER_LINEAR)
     ok = (d > 0) & (uu > 0) & (uu < 255) & (vv > 0) & (vv < 191)
     assert np.abs(warped - ga)[ok].mean() < 0.5 * np.abs(gb - ga)[ok].mean()
+
+
+def test_real_tum_frames_as_a_plain_folder_agree_with_load_tum(shared_data, tmp_path):
+    """TUM fr1/xyz frames given as an image folder: with groundtruth.txt (tum, matched by timestamp) and
+    with a COLMAP model written from the same poses (FULL_OPENCV with fr1's distortion), the images,
+    poses and intrinsics equal load_tum's (which undistorts and resizes the same way)."""
+    root = shared_data / "tum" / "fr1_xyz_two_frames"
+    if not root.is_dir():
+        pytest.skip(f"{root} absent")
+    from fusion_jax.data import TUM_CALIBRATIONS, load_tum
+
+    config = fj.FusionConfig(width=64, height=48)
+    ref = load_tum(root, config=config)
+    names = [f"{f.name}.png" for f in ref.frames]
+    fx, fy, cx, cy, *dist = TUM_CALIBRATIONS["freiburg1"]
+    a = load_posed_images(
+        root / "rgb",
+        root / "groundtruth.txt",
+        format="tum",
+        intrinsics=fj.Intrinsics(fx, fy, cx, cy),
+        distortion=dist,
+        config=config,
+    )
+    params = " ".join(map(str, [fx, fy, cx + 0.5, cy + 0.5, *dist[:4], dist[4], 0, 0, 0]))
+    model = write_colmap(
+        tmp_path / "sparse",
+        names,
+        [f.world_from_camera for f in ref.frames],
+        f"1 FULL_OPENCV 640 480 {params}",
+    )
+    b = load_posed_images(root / "rgb", model, format="colmap", config=config)
+    for p in (a, b):
+        assert p.names == [f.name for f in ref.frames]
+        np.testing.assert_allclose(p.poses, np.stack([f.world_from_camera for f in ref.frames]), atol=1e-7)
+        np.testing.assert_allclose(p.images, np.stack([f.image for f in ref.frames]), atol=1e-6)
+        k, kr = p.intrinsics, ref.frames[0].intrinsics
+        assert [float(v) for v in (k.fx, k.fy, k.cx, k.cy)] == pytest.approx(
+            [float(v) for v in (kr.fx, kr.fy, kr.cx, kr.cy)], abs=1e-4
+        )
