@@ -240,6 +240,9 @@ def test_colmap_unregistered_image_is_an_error_unless_skipped(tmp_path):
         load_posed_images(tmp_path / "images", model, format="colmap", config=SMALL)
     p = load_posed_images(tmp_path / "images", model, format="colmap", config=SMALL, skip_unposed=True)
     assert p.names == ["a", "b"] and p.dropped == {"no_pose": 1}
+    (tmp_path / "images" / "b.png").unlink()
+    with pytest.raises(DataError, match=r"images\.txt has 2 poses for 2 images: b\.png is not in"):
+        load_posed_images(tmp_path / "images", model, format="colmap", config=SMALL, skip_unposed=True)
 
 
 def test_dvmvs_folder_and_load_dvmvs_ground_truth(tmp_path):

@@ -279,20 +279,23 @@ def _relative_names(paths: list[Path], root: Path) -> list[str]:
 def _colmap_poses(paths, root, model_dir):
     images, cameras = read_colmap_model(model_dir)
     by_file = {}
-    for name, value in images.items():
-        by_file.setdefault(Path(name).name, []).append(value)
-    out, used = [], set()
+    for name in images:
+        by_file.setdefault(Path(name).name, []).append(name)
+    out, used, matched = [], set(), set()
     for rel, p in zip(_relative_names(paths, root), paths, strict=True):
-        if rel in images:
-            out.append(images[rel])
-        elif len(by_file.get(p.name, [])) == 1:
-            out.append(by_file[p.name][0])
-        else:
-            out.append(None)
-            continue
-        used.add(out[-1][1])
+        name = rel if rel in images else (by_file[p.name][0] if len(by_file.get(p.name, [])) == 1 else None)
+        out.append(None if name is None else images[name])
+        if name is not None:
+            matched.add(name)
+            used.add(images[name][1])
     if not used:
         raise DataError(f"no image of {root} is in the COLMAP model {model_dir} (matched by NAME)")
+    extra = [n for n in images if n not in matched]
+    if extra:
+        raise DataError(
+            f"{Path(model_dir) / 'images.txt'} has {len(images)} poses for {len(paths)} images: "
+            f"{extra[0]} is not in {root}"
+        )
     cams = {cameras[c] for c in used}
     intrinsics = {(c.model, c.params) for c in cams}
     if len(intrinsics) > 1:
