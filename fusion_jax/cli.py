@@ -164,6 +164,11 @@ def _png16(values: np.ndarray) -> np.ndarray:
     return np.clip(np.round(values * 1000.0), 0, 65535).astype(np.uint16)
 
 
+def _imwrite(path: Path, image: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), image):  # OpenCV reports a failed write by its return value only
+        raise OSError(f"could not write {path}")
+
+
 def _colour(values: np.ndarray, lo: float, hi: float, reverse: bool) -> np.ndarray:
     t = np.clip((np.log(values) - np.log(lo)) / (np.log(hi) - np.log(lo)), 0, 1)
     t = 1 - t if reverse else t
@@ -179,13 +184,13 @@ def write_outputs(tmp: Path, result, posed, xyz, rgb, conf, max_std: float) -> N
         stem = posed.names[kf.index]
         np.save(tmp / "depth" / f"{stem}.npy", kf.depth)
         np.save(tmp / "uncertainty" / f"{stem}.npy", kf.std)
-        cv2.imwrite(str(tmp / "depth" / f"{stem}.png"), _png16(kf.depth))
-        cv2.imwrite(str(tmp / "uncertainty" / f"{stem}.png"), _png16(kf.std))
+        _imwrite(tmp / "depth" / f"{stem}.png", _png16(kf.depth))
+        _imwrite(tmp / "uncertainty" / f"{stem}.png", _png16(kf.std))
         image = cv2.cvtColor(np.round(posed.images[kf.index] * 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
         depth = _colour(kf.depth, config.min_depth, config.max_depth, reverse=True)
         std = _colour(np.maximum(kf.std, 1e-3), 1e-2, 3.0, reverse=False)
         std[~keep_mask(kf, config, max_std)] //= 3  # dim what the cloud leaves out
-        cv2.imwrite(str(tmp / "preview" / f"{stem}.png"), np.concatenate([image, depth, std], axis=1))
+        _imwrite(tmp / "preview" / f"{stem}.png", np.concatenate([image, depth, std], axis=1))
     write_ply(tmp / "cloud.ply", xyz, rgb, conf)
 
 

@@ -305,3 +305,12 @@ def test_hololens_few_frames_against_ground_truth(shared_data, tmp_path, capsys)
     assert scores and np.mean(scores) < 0.5, scores
     ply = plyfile.PlyData.read(str(out / "cloud.ply"))
     assert len(ply["vertex"].data) == summary["points"] > 0
+
+
+def test_console_script_and_make_target_are_declared():
+    import tomllib
+
+    meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert meta["project"]["scripts"]["fusion-jax"] == "fusion_jax.cli:main"
+    assert any(d.startswith("plyfile") for d in meta["project"]["optional-dependencies"]["dev"])
+    assert "$(BIN)/fusion-jax reconstruct $(ARGS)" in (ROOT / "Makefile").read_text()
