@@ -156,6 +156,17 @@ def test_tum_matched_by_timestamps_interpolates(tmp_path):
     np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-9)
 
 
+def test_tum_images_far_from_every_trajectory_pose(tmp_path):
+    traj = tmp_path / "traj.txt"
+    traj.write_text("".join(tum_line(t, m) for t, m in zip([0.0, 10.0], trajectory(2), strict=True)))
+    write_images(tmp_path / "rgb", ["5.000000.png", "5.500000.png"])
+    k = fj.Intrinsics(*SOURCE_K)
+    with pytest.raises(DataError, match=r"5\.000000\.png: no pose in .*traj\.txt \(2 of 2 images"):
+        load_posed_images(tmp_path / "rgb", traj, format="tum", intrinsics=k, config=SMALL)
+    with pytest.raises(DataError, match=r"no image of .*rgb has a pose in .*traj\.txt"):
+        load_posed_images(tmp_path / "rgb", traj, format="tum", intrinsics=k, config=SMALL, skip_unposed=True)
+
+
 def test_tum_matched_by_order(tmp_path):
     poses = trajectory(3)
     traj = tmp_path / "traj.txt"

@@ -363,6 +363,8 @@ def load_posed_images(
             f"pass skip_unposed / --skip-unposed to leave them out)"
         )
     chosen = [(p, m) for p, m in zip(paths, per_image, strict=True) if m is not None]
+    if not chosen:
+        raise DataError(f"no image of {root} has a pose in {poses}")
     if max_frames is not None:
         chosen = chosen[:max_frames]
 
