@@ -42,6 +42,7 @@ from ._photometric import (
     warp_coordinates,
 )
 from ._prior import Prior, constant_prior, uniform_prior
+from ._reconstruct import KeyframeDepth, Reconstruction, point_cloud, reconstruct
 from ._regularisers import normal_cost, normal_cost_hessian, normal_residuals, tv_cost, tv_cost_majoriser
 from ._stencil import Multigrid, Stencil, solve_stencil
 from ._uncertainty import depth_std, entropy
@@ -51,9 +52,11 @@ __all__ = [
     "Extraction",
     "FusionConfig",
     "Intrinsics",
+    "KeyframeDepth",
     "KeyframeState",
     "Multigrid",
     "Prior",
+    "Reconstruction",
     "Stencil",
     "StencilNewton",
     "add_frame",
@@ -92,6 +95,8 @@ __all__ = [
     "photometric_cost_volume",
     "photometric_log_likelihood",
     "photometric_logits",
+    "point_cloud",
+    "reconstruct",
     "relative_pose",
     "solve_stencil",
     "tv_cost",

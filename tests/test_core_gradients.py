@@ -51,10 +51,10 @@ def volume(a):
 
 
 def _fd_check(f, a, eps, *, rel=0.05, abs_=1e-4, min_fd=1e-3):
-    """jax.grad of f against a central difference; f and its gradient are compiled once each."""
-    g = float(jax.jit(jax.grad(f))(a))
-    f_jit = jax.jit(f)
-    fd = float((f_jit(a + eps) - f_jit(a - eps)) / (2 * eps))
+    """jax.grad of f against a central difference, both from one compiled value_and_grad."""
+    value_and_grad = jax.jit(jax.value_and_grad(f))
+    g = float(value_and_grad(a)[1])
+    fd = float((value_and_grad(a + eps)[0] - value_and_grad(a - eps)[0]) / (2 * eps))
     assert np.isfinite(g)
     assert abs(fd) > min_fd  # the check has something to see
     assert g == pytest.approx(fd, rel=rel, abs=abs_), (g, fd)
@@ -116,13 +116,13 @@ def test_grad_wrt_pose_and_prior_logits_through_mapper_and_extract():
         return jnp.sum(WEIGHTS * fj.extract(state, K, CFG).depth) / (H * W)
 
     tx, scale = float(pose[0, 3]), 1.0
-    g_tx, g_scale = (float(v) for v in jax.jit(jax.grad(f, argnums=(0, 1)))(tx, scale))
-    f_jit = jax.jit(f)
+    value_and_grad = jax.jit(jax.value_and_grad(f, argnums=(0, 1)))
+    g_tx, g_scale = (float(v) for v in value_and_grad(tx, scale)[1])
     for i, (g, h) in enumerate(((g_tx, 1e-3), (g_scale, 2e-2))):
         args_p, args_m = [tx, scale], [tx, scale]
         args_p[i] += h
         args_m[i] -= h
-        fd = float((f_jit(*args_p) - f_jit(*args_m)) / (2 * h))
+        fd = float((value_and_grad(*args_p)[0] - value_and_grad(*args_m)[0]) / (2 * h))
         assert np.isfinite(g) and abs(fd) > 1e-4
         assert g == pytest.approx(fd, rel=0.1, abs=1e-4), (i, g, fd)
 
@@ -147,12 +147,10 @@ def test_grad_wrt_network_parameters_through_extract():
         state = fj.init_keyframe(image[0], np.eye(4), fj.Prior(p, n, b), CFG)
         return jnp.sum(WEIGHTS * fj.extract(state, K, CFG).depth) / (H * W)
 
-    _fd_check(f, 0.0, 0.05, rel=0.1, abs_=1e-5, min_fd=1e-5)
+    _fd_check(f, 0.0, 0.01, rel=0.1, abs_=1e-5, min_fd=1e-5)
 
 
 # --- every public entry point under outer transformations, with closed-over constants --------------
-
-MODES = ("eager", "jit", "vmap")
 
 
 @pytest.fixture(scope="module")
@@ -162,29 +160,26 @@ def fused_state():
     return fj.add_frame(fj.init_keyframe(keyframe, np.eye(4), prior, CFG), reference, pose, K, CFG)
 
 
-@pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("regulariser", REGULARISERS)
 @pytest.mark.parametrize("solver", SOLVERS)
-def test_extract_under_transformations(fused_state, solver, regulariser, mode):
-    run = lambda: fj.extract(fused_state, K, CFG, regulariser, "argmax", solver)  # noqa: E731
-    eager = run()
-    if mode == "eager":
-        out = eager.depth
-    elif mode == "jit":
-        out = jax.jit(lambda: run().depth)()  # nothing but closed-over constants
-    else:
-        probs = jnp.stack([fused_state.probabilities, fused_state.probabilities])
-        out = jax.vmap(
-            lambda p: (
-                fj.extract_depth(p, NORMALS, BOUNDARIES, K, CFG, regulariser=regulariser, solver=solver).depth
-            )
-        )(probs)[1]
-    out = np.asarray(out)
-    assert out.shape == (H, W) and np.all(np.isfinite(out))
-    np.testing.assert_allclose(out, np.asarray(eager.depth), rtol=2e-3, atol=2e-3)
+def test_extract_eager_jit_and_vmap_agree(fused_state, solver, regulariser):
+    """The same extraction eagerly, inside an outer jax.jit whose only inputs are closed-over constants
+    (the case where a per-argument "am I traced?" test picked the wrong compilation), and under vmap."""
+    eager = np.asarray(fj.extract(fused_state, K, CFG, regulariser, "argmax", solver).depth)
+    jitted = jax.jit(lambda: fj.extract(fused_state, K, CFG, regulariser, "argmax", solver).depth)()
+    probs = jnp.stack([fused_state.probabilities, volume(0.0)])
+    batched = jax.vmap(
+        lambda p: (
+            fj.extract_depth(p, NORMALS, BOUNDARIES, K, CFG, regulariser=regulariser, solver=solver).depth
+        )
+    )(probs)
+    one = fj.extract_depth(volume(0.0), NORMALS, BOUNDARIES, K, CFG, regulariser=regulariser, solver=solver)
+    assert eager.shape == (H, W) and np.all(np.isfinite(eager))
+    for got, want in ((jitted, eager), (batched[0], eager), (batched[1], one.depth)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-3, atol=2e-3)
 
 
-@pytest.mark.parametrize("mode", MODES + ("grad",))
+@pytest.mark.parametrize("mode", ("eager", "jit", "vmap", "grad"))
 def test_mapper_entry_points_under_transformations(mode):
     keyframe, reference, pose = _scene()
     prior = fj.Prior(volume(0.0), NORMALS, BOUNDARIES)
