@@ -65,15 +65,15 @@ def check_rigid(matrix: np.ndarray, name: str) -> None:
     if not np.all(np.isfinite(m)):
         raise ValueError(f"{name}: contains non-finite values (NaN or inf)")
     r = m[:3, :3]
-    if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
-        raise ValueError(f"{name}: last row must be 0 0 0 1, got {np.array2string(m[3], precision=4)}")
     err = float(np.max(np.abs(r.T @ r - np.eye(3))))
     det = float(np.linalg.det(r))
     if err > RIGID_ATOL or abs(det - 1.0) > RIGID_ATOL:
         raise ValueError(
-            f"{name}: not a rigid transform (max |R^T R - I| = {err:.3g}, det R = {det:.4g}; need a "
-            "rotation: orthonormal with det 1)"
+            f"{name} is not rigid (max |R^T R - I| = {err:.3g}, det R = {det:.4g}; need a rotation: "
+            "orthonormal with det 1)"
         )
+    if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=RIGID_ATOL):
+        raise ValueError(f"{name}'s last row must be 0 0 0 1, got {np.array2string(m[3], precision=4)}")
 
 
 def check_unit_quaternion(q: np.ndarray, name: str, atol: float = RIGID_ATOL) -> None:

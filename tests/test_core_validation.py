@@ -48,11 +48,11 @@ BAD_CALLS = {
         lambda s: fj.add_frame(
             s, IMG, _pose(lambda m: m.__setitem__((slice(0, 3), slice(0, 3)), 2 * np.eye(3))), K, CFG
         ),
-        "world_from_camera: not a rigid transform",
+        "world_from_camera is not rigid",
     ),
     "pose last row 0 0 0 2": (
         lambda s: fj.add_frame(s, IMG, _pose(lambda m: m.__setitem__((3, 3), 2.0)), K, CFG),
-        "world_from_camera: last row must be 0 0 0 1",
+        "world_from_camera's last row must be 0 0 0 1",
     ),
     "pose reflection": (
         lambda s: fj.add_frame(s, IMG, np.diag([1.0, 1.0, -1.0, 1.0]), K, CFG),

@@ -23,12 +23,12 @@ import numpy as np
 from jaxtyping import Float
 
 from .._camera import Intrinsics
+from .._checks import check_rigid
 from .._config import FusionConfig
 from ._frame import DataError, Frame, Sequence
 from ._io import (
     check_max_frames,
-    read_color,
-    read_depth_png,
+    read_rgbd,
     require_dir,
     require_file,
     resize_color,
@@ -111,25 +111,21 @@ class Fit:
 # --- poses ----------------------------------------------------------------------------------------
 
 
-def check_rigid(m: np.ndarray, where: str) -> Float[np.ndarray, "4 4"]:
-    """A finite 4x4 rigid transform (R^T R = I, det R = 1, last row 0 0 0 1 within ``RIGID_ATOL``).
+def rigid_pose(m: np.ndarray, where: str) -> Float[np.ndarray, "4 4"]:
+    """A finite 4x4 rigid transform (``fusion_jax._checks.check_rigid``: R^T R = I, det R = 1, last row
+    0 0 0 1), as a DataError starting with ``where`` (file:line) otherwise.
 
     Returns it with R replaced by the nearest rotation (SVD), so rounding in the file does not
-    accumulate. ``where`` (file:line) starts the DataError's message otherwise.
+    accumulate.
     """
     m = np.asarray(m, dtype=np.float64)
-    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
-        raise DataError(f"{where}: pose is not a finite 4x4 matrix")
-    r = m[:3, :3]
-    err = float(np.max(np.abs(r.T @ r - np.eye(3))))
-    det = float(np.linalg.det(r))
-    if err > RIGID_ATOL or abs(det - 1.0) > RIGID_ATOL:
-        raise DataError(
-            f"{where}: pose is not rigid (max |R^T R - I| = {err:.2g}, det R = {det:.4g}; need a rotation)"
-        )
-    if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=RIGID_ATOL):
-        raise DataError(f"{where}: pose's last row is {m[3].tolist()}, need [0, 0, 0, 1]")
-    u, _, vt = np.linalg.svd(r)
+    if m.shape != (4, 4):
+        raise DataError(f"{where}: pose is not a 4x4 matrix")
+    try:
+        check_rigid(m, f"{where}: pose")
+    except ValueError as e:
+        raise DataError(str(e)) from None
+    u, _, vt = np.linalg.svd(m[:3, :3])
     out = np.eye(4)
     out[:3, :3] = u @ vt
     out[:3, 3] = m[:3, 3]
@@ -156,7 +152,7 @@ def read_pose_lines(path: str | Path, *, world_to_camera: bool = False) -> Float
             ) from None
         if vals.size != 16:
             raise DataError(f"{where}: expected 16 numbers (a flattened 4x4 matrix), got {vals.size}")
-        m = check_rigid(vals.reshape(4, 4), where)
+        m = rigid_pose(vals.reshape(4, 4), where)
         poses.append(np.linalg.inv(m) if world_to_camera else m)
     if not poses:
         raise DataError(f"pose file has no poses: {path}")
@@ -211,13 +207,7 @@ def load_dvmvs(
     for i in range(n):
         cpath = images[i]
         dpath = root / "depth" / f"{cpath.stem}.png"
-        image = read_color(cpath)
-        depth = read_depth_png(dpath, DVMVS_DEPTH_SCALE)
-        if image.shape[:2] != depth.shape:
-            raise DataError(
-                f"depth is {depth.shape[1]}x{depth.shape[0]} but colour is "
-                f"{image.shape[1]}x{image.shape[0]}: {dpath}"
-            )
+        image, depth = read_rgbd(cpath, dpath, DVMVS_DEPTH_SCALE)
         if fit is None:
             fit = Fit.centre_crop(image.shape[1], image.shape[0], w, h)
             out_k = fit.intrinsics(k)

@@ -97,6 +97,20 @@ def read_color(path: Path) -> Float[np.ndarray, "H W 3"]:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
 
 
+def read_rgbd(
+    color_path: Path, depth_path: Path, scale: float
+) -> tuple[Float[np.ndarray, "H W 3"], Float[np.ndarray, "H W"]]:
+    """A registered colour image and depth PNG (``read_color``, ``read_depth_png``) of the same size."""
+    image = read_color(color_path)
+    depth = read_depth_png(depth_path, scale)
+    if image.shape[:2] != depth.shape:
+        raise DataError(
+            f"depth is {depth.shape[1]}x{depth.shape[0]} but colour is "
+            f"{image.shape[1]}x{image.shape[0]}: {depth_path}"
+        )
+    return image, depth
+
+
 def read_depth_png(path: Path, scale: float, invalid: tuple[int, ...] = (0,)) -> Float[np.ndarray, "H W"]:
     """A 16-bit single-channel depth PNG as float32 metres (raw / scale), 0 where raw is in ``invalid``."""
     require_file(path, "depth image")

@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 from .._camera import Intrinsics
 from .._config import FusionConfig
-from ._dvmvs import Fit, check_rigid, list_images, read_camera_matrix, read_pose_lines
+from ._dvmvs import Fit, list_images, read_camera_matrix, read_pose_lines, rigid_pose
 from ._frame import DataError
 from ._io import check_max_frames, read_color, require_dir, require_file
 from ._tum import MAX_DT, interpolate_pose, pose_matrix
@@ -94,7 +94,7 @@ def read_tum_trajectory(path: str | Path) -> tuple[Float[np.ndarray, " N"], Floa
             raise DataError(f"{where}: expected 'timestamp tx ty tz qx qy qz qw', got {line[:80]!r}")
         q = _unit_quaternion(vals[4:8], where)
         times.append(vals[0])
-        poses.append(check_rigid(pose_matrix(vals[1:4], q), where))
+        poses.append(rigid_pose(pose_matrix(vals[1:4], q), where))
     if not poses:
         raise DataError(f"trajectory file has no poses: {path}")
     return np.array(times), np.stack(poses)
@@ -220,7 +220,7 @@ def read_colmap_images(path: str | Path) -> dict[str, tuple[Float[np.ndarray, "4
         world_from_camera[:3, :3] = camera_from_world[:3, :3].T
         world_from_camera[:3, 3] = -camera_from_world[:3, :3].T @ vals[4:7]
         name = " ".join(parts[9:])  # COLMAP names may contain spaces
-        out[name] = (check_rigid(world_from_camera, where), cam_id)
+        out[name] = (rigid_pose(world_from_camera, where), cam_id)
     if not out:
         raise DataError(f"COLMAP images file has no images: {path}")
     return out

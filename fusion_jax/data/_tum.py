@@ -20,9 +20,8 @@ from ._frame import DataError, Frame, Sequence
 from ._io import (
     check_max_frames,
     imread,
-    read_color,
-    read_depth_png,
     read_numbers,
+    read_rgbd,
     require_dir,
     require_file,
     resize_color,
@@ -440,13 +439,7 @@ def load_tum(
     frames = []
     for i, j, pose in chosen:
         rgb_path, dep_path = root / rgb_f[i], root / dep_f[j]
-        image = read_color(rgb_path)
-        depth = read_depth_png(dep_path, DEPTH_SCALE)
-        if image.shape[:2] != depth.shape:
-            raise DataError(
-                f"depth is {depth.shape[1]}x{depth.shape[0]} but colour is "
-                f"{image.shape[1]}x{image.shape[0]}: {dep_path}"
-            )
+        image, depth = read_rgbd(rgb_path, dep_path, DEPTH_SCALE)
         if undist is None:
             src_h, src_w = depth.shape
             k_src = calibration_at_size(k, calibrated_size, (src_w, src_h), rgb_path)
