@@ -72,6 +72,8 @@ def test_layout_and_metadata(written):
         "525.000000",
         "319.500000",
         "239.500000",
+        "640",
+        "480",
     ]
     rgb_t, rgb_f = read_tum_list(path / "rgb.txt")
     dep_t, dep_f = read_tum_list(path / "depth.txt")

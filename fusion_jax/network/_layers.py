@@ -7,20 +7,20 @@ from collections.abc import Callable
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
-def imagenet_normalise(image: Float[Array, "B H W 3"]) -> Float[Array, "B H W 3"]:
+def imagenet_normalise(image: Float[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3"]:
     """RGB in [0, 1] -> (x - mean) / std with the ImageNet statistics."""
     mean = jnp.asarray(IMAGENET_MEAN, image.dtype)
     std = jnp.asarray(IMAGENET_STD, image.dtype)
     return (image - mean) / std
 
 
-def resize(x: Float[Array, "B h w C"], height: int, width: int) -> Float[Array, "B H W C"]:
+def resize(x: Float[ArrayLike, "B h w C"], height: int, width: int) -> Float[Array, "B H W C"]:
     """Bilinear resize of an NHWC batch (antialiased when shrinking)."""
     return jax.image.resize(x, (x.shape[0], height, width, x.shape[3]), method="bilinear")
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 
 def _masked_mean(per_pixel: Float[Array, "*s"], valid: Bool[Array, "*s"]) -> Float[Array, ""]:
@@ -12,7 +12,9 @@ def _masked_mean(per_pixel: Float[Array, "*s"], valid: Bool[Array, "*s"]) -> Flo
     return jnp.sum(jnp.where(valid, per_pixel, 0.0)) / jnp.maximum(jnp.sum(w), 1.0)
 
 
-def ordinal_loss_per_pixel(logits: Float[Array, "*s K"], target: Int[Array, "*s"]) -> Float[Array, "*s"]:
+def ordinal_loss_per_pixel(
+    logits: Float[ArrayLike, "*s K"], target: Int[ArrayLike, "*s"]
+) -> Float[Array, "*s"]:
     """Eq. 1 per pixel: -[sum_{k<=k*} log P(k*>=k) + sum_{k>k*} log(1 - P(k*>=k))].
 
     P(k* >= k) is the reverse cumulative sum of softmax(logits). Computed in log space with the
@@ -38,14 +40,14 @@ def ordinal_loss_per_pixel(logits: Float[Array, "*s K"], target: Int[Array, "*s"
 
 
 def ordinal_loss(
-    logits: Float[Array, "*s K"], target: Int[Array, "*s"], valid: Bool[Array, "*s"]
+    logits: Float[ArrayLike, "*s K"], target: Int[ArrayLike, "*s"], valid: Bool[ArrayLike, "*s"]
 ) -> Float[Array, ""]:
     """Ordinal loss (eq. 1) averaged over valid pixels."""
     return _masked_mean(ordinal_loss_per_pixel(logits, target), valid)
 
 
 def normal_loss(
-    pred: Float[Array, "*s 3"], target: Float[Array, "*s 3"], valid: Bool[Array, "*s"]
+    pred: Float[ArrayLike, "*s 3"], target: Float[ArrayLike, "*s 3"], valid: Bool[ArrayLike, "*s"]
 ) -> Float[Array, ""]:
     """Mean of 1 - cos(angle) between predicted and ground-truth normals over valid pixels."""
     pn = pred / jnp.sqrt(jnp.sum(pred**2, -1, keepdims=True) + 1e-12)
@@ -54,7 +56,7 @@ def normal_loss(
 
 
 def balanced_bce_loss(
-    logits: Float[Array, "*s"], target: Float[Array, "*s"], valid: Bool[Array, "*s"]
+    logits: Float[ArrayLike, "*s"], target: Float[ArrayLike, "*s"], valid: Bool[ArrayLike, "*s"]
 ) -> Float[Array, ""]:
     """Class-balanced binary cross-entropy for (soft) boundary targets in [0, 1].
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from .._config import FusionConfig
 from .._prior import Prior, constant_prior
@@ -72,11 +72,11 @@ class PriorNetwork:
         """The constant-prior baseline: the training histogram at every pixel."""
         return constant_prior(jnp.asarray(self.mean_distribution), config or self.config)
 
-    def outputs(self, images: Float[Array, "B H W 3"]) -> dict[str, Array]:
+    def outputs(self, images: Float[ArrayLike, "B H W 3"]) -> dict[str, Array]:
         """Raw network outputs for a batch of RGB [0, 1] images."""
         return self._apply(self.variables, jnp.asarray(images, jnp.float32))
 
-    def predict(self, image: Float[Array, "H W 3"]) -> Prior:
+    def predict(self, image: Float[ArrayLike, "H W 3"]) -> Prior:
         """Prior for one RGB image in [0, 1]: softmax probabilities, unit normals, sigmoid boundaries."""
         image = jnp.asarray(image, jnp.float32)
         if image.ndim != 3 or image.shape[-1] != 3:
