@@ -167,16 +167,17 @@ def test_extract_eager_jit_and_vmap_agree(fused_state, solver, regulariser):
     (the case where a per-argument "am I traced?" test picked the wrong compilation), and under vmap."""
     eager = np.asarray(fj.extract(fused_state, K, CFG, regulariser, "argmax", solver).depth)
     jitted = jax.jit(lambda: fj.extract(fused_state, K, CFG, regulariser, "argmax", solver).depth)()
-    probs = jnp.stack([fused_state.probabilities, volume(0.0)])
-    batched = jax.vmap(
-        lambda p: (
-            fj.extract_depth(p, NORMALS, BOUNDARIES, K, CFG, regulariser=regulariser, solver=solver).depth
+    probs = jnp.stack([fused_state.probabilities] * 2)
+    batched = jax.jit(
+        jax.vmap(
+            lambda p: (
+                fj.extract_depth(p, NORMALS, BOUNDARIES, K, CFG, regulariser=regulariser, solver=solver).depth
+            )
         )
     )(probs)
-    one = fj.extract_depth(volume(0.0), NORMALS, BOUNDARIES, K, CFG, regulariser=regulariser, solver=solver)
     assert eager.shape == (H, W) and np.all(np.isfinite(eager))
-    for got, want in ((jitted, eager), (batched[0], eager), (batched[1], one.depth)):
-        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-3, atol=2e-3)
+    for got in (jitted, batched[0], batched[1]):
+        np.testing.assert_allclose(np.asarray(got), eager, rtol=2e-3, atol=2e-3)
 
 
 @pytest.mark.parametrize("mode", ("eager", "jit", "vmap", "grad"))

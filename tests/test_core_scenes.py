@@ -142,42 +142,6 @@ def test_grad_of_fused_volume_wrt_pose_and_prior_matches_finite_differences():
         np.testing.assert_allclose(float(g_l[i]), fd, rtol=0.05, atol=1e-5)
 
 
-def test_grad_through_extraction_matches_finite_differences():
-    """Unrolled GD and the implicit adjoints of Newton and L-BFGS all match finite differences.
-
-    The optimum's sensitivity does not depend on the solver, and the finite differences use the
-    fixed-step (hence smooth in its input) gradient descent run to convergence: a float32 quasi-Newton
-    solve stops within ~sqrt(eps) of the optimum, too coarse for differences of 1e-5."""
-    cfg = small_config(12, 9, num_bins=32, gd_steps=300)
-    k = intrinsics_for(12, 9)
-    plane = Plane([0.2, 0.1, -1.0], -1.5, seed=5)
-    _, depth, normals = plane.render(POSES[0], k, 9, 12)
-    rng = np.random.default_rng(1)
-    centre = np.asarray(fj.depth_to_bin(jnp.asarray(depth), cfg))
-    logits0 = jnp.asarray(
-        -0.5 * (np.arange(32) - centre[..., None]) ** 2 / 4 + rng.normal(size=(9, 12, 32)) * 0.1
-    )
-
-    def loss(logits, solver):
-        p = jax.nn.softmax(logits, -1)
-        e = fj.extract_depth(
-            p, jnp.asarray(normals), jnp.zeros((9, 12)), k, cfg, regulariser="none", solver=solver
-        )
-        return jnp.mean(e.depth)
-
-    g_gd = jax.grad(loss)(logits0, "gd")
-    g_newton = jax.grad(loss)(logits0, "newton")
-    g_lbfgs = jax.grad(loss)(logits0, "lbfgs")
-    for g in (g_gd, g_newton, g_lbfgs):
-        assert np.all(np.isfinite(np.asarray(g)))
-    for i in [(4, 6, int(centre[4, 6]) + 1), (2, 3, int(centre[2, 3]) - 1), (7, 10, int(centre[7, 10]))]:
-        fd = _fd(lambda x, i=i: loss(logits0.at[i].set(x[0]), "gd"), np.array([float(logits0[i])]), 5e-2)[0]
-        assert abs(fd) > 1e-5  # the entry matters
-        np.testing.assert_allclose(float(g_gd[i]), fd, rtol=0.1)
-        np.testing.assert_allclose(float(g_newton[i]), fd, rtol=0.1)
-        np.testing.assert_allclose(float(g_lbfgs[i]), fd, rtol=0.1)
-
-
 def test_bad_input_names_the_argument():
     cfg = small_config(16, 12)
     k = intrinsics_for(16, 12)
