@@ -68,6 +68,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="normal-term weight (default: the network's calibrated value, else the paper's 1e7)",
     )
     p.add_argument(
+        "--calibration",
+        default="fitted",
+        choices=("fitted", "paper"),
+        help="likelihood calibration: the checkpoint's fitted one (default; the paper's model when it has "
+        "none) or the paper's (raw network prior, softmax(-SSD / 2) per frame, independent frames)",
+    )
+    p.add_argument(
         "--strict",
         action="store_true",
         help="an RGB frame that gets no depth frame in the association is an error (default: skipped "
@@ -163,6 +170,8 @@ def _run(args, out_root: Path) -> int:
     try:
         name, sequence = load_sequence(args, config)
         prior_source = make_prior_source(args.prior, config, args.checkpoint)
+        if args.calibration == "paper":
+            prior_source.calibration, prior_source.calibration_name = None, "paper"
         if args.lambda_normal is not None:
             config = dataclasses.replace(config, lambda_normal=args.lambda_normal)
         elif prior_source.lambda_normal is not None:

@@ -16,6 +16,9 @@ class PriorSource:
     name: str = "uniform"
     # The normal-term weight that suits this source's normals (None: keep the config's, the paper's 1e7).
     lambda_normal: float | None = None
+    # The fitted likelihood calibration of `python -m train.calibrate_fusion` (None: the paper's model).
+    calibration: fj.FusionCalibration | None = None
+    calibration_name: str = "paper"
 
     def __init__(self, config: fj.FusionConfig):
         self.config = config
@@ -45,6 +48,15 @@ class NetworkPriorSource(PriorSource):
         self.histogram = jnp.asarray(self.network.mean_distribution)
         if "lambda_normal" in meta:  # written by `python -m train.calibrate`
             self.lambda_normal = float(meta["lambda_normal"])
+        if "fusion_calibration" in meta:  # written by `python -m train.calibrate_fusion`
+            fitted = meta["fusion_calibration"]
+            try:
+                self.calibration = fj.FusionCalibration.from_dict(
+                    {k: v for k, v in fitted.items() if k not in ("model", "fit", "warp_fit")}
+                )
+            except (TypeError, ValueError) as e:
+                raise DataError(f"{self.name}: bad fusion_calibration in the checkpoint ({e})") from None
+            self.calibration_name = f"fitted ({fitted.get('model', '?')})"
 
     def __call__(self, image) -> fj.Prior:
         return self.network.predict(image)

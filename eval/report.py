@@ -70,7 +70,8 @@ def markdown_tables(result: EvaluationResult, sequence: str) -> str:
         f"# {sequence}: {len(result.keyframes)} keyframes, {result.frames} frames, "
         f"wall time {result.wall_time_s:.1f} s",
         "",
-        f"Prior: `{result.prior}`; normal-term weight lambda = {result.lambda_normal:g}. "
+        f"Prior: `{result.prior}`; normal-term weight lambda = {result.lambda_normal:g}; "
+        f"likelihood calibration: {result.calibration}. "
         "Metrics are averaged over keyframes (pooled figures in metrics.json).",
         "",
     ]
@@ -97,7 +98,35 @@ def markdown_tables(result: EvaluationResult, sequence: str) -> str:
                 line += " " + " | ".join(f"{v:.3f}" for v in ref) + " |" if ref else " - | - | - |"
             lines.append(line)
         lines.append("")
+    lines += probabilistic_table(result)
     return "\n".join(lines)
+
+
+def probabilistic_table(result: EvaluationResult) -> list[str]:
+    """Table 4: the GT likelihood, calibration and sparsification of every row (eval/probabilistic.py)."""
+    k = u_bins(result.keyframes[0]) if result.keyframes else 64
+    lines = [
+        "## Table 4: probabilistic scores",
+        "",
+        f"NLL: -log p of the ground-truth bin (nats; uniform = log {k} = {np.log(k):.2f}), and as a density "
+        "in 1/m (p / bin width) and under the KDE. ECE of the largest-bin confidence (15 bins). Coverage: "
+        "GT inside the central 50 % / 90 % interval (nominal 0.5 / 0.9). AUSE of L1-rel, pixels ranked by "
+        "std (and by entropy). Averaged over keyframes.",
+    ]
+    head = (
+        "| System | NLL | NLL (1/m) | NLL KDE (1/m) | ECE | cov. 50 % | cov. 90 % | AUSE std | AUSE entropy |"
+    )
+    lines += ["", head, "|" + "---|" * (head.count("|") - 1)]
+    for table in ("fusion", "regularisation", "warping"):
+        for row, m in result.table(table).items():
+            if "nll" not in m:
+                continue
+            name = f"{TITLES[table].split(':')[0]}: {ROW_NAMES[table][row]}"
+            vals = [m.get(k, float("nan")) for k in ("nll", "nll_density", "nll_kde", "ece", "coverage50")]
+            vals += [m.get(k, float("nan")) for k in ("coverage90", "ause_l1_rel", "ause_l1_rel_entropy")]
+            lines.append(f"| {name} | " + " | ".join(f"{v:.3f}" for v in vals) + " |")
+    lines.append("")
+    return lines
 
 
 def metrics_json(result: EvaluationResult, sequence: str) -> dict:
@@ -107,6 +136,7 @@ def metrics_json(result: EvaluationResult, sequence: str) -> dict:
         frames=result.frames,
         prior=result.prior,
         lambda_normal=result.lambda_normal,
+        calibration=result.calibration,
         sequence=sequence,
         wall_time_s=result.wall_time_s,
         averaging="mean over keyframes of per-keyframe metrics; 'pooled' holds all valid pixels together",
@@ -124,7 +154,7 @@ def metrics_json(result: EvaluationResult, sequence: str) -> dict:
                 "frames_fused": k.frames_fused,
                 "fused_l1_rel": k.metrics[("fusion", "fused")]["l1_rel"],
                 "rows": {
-                    f"{t}/{r}": {**k.metrics[(t, r)], **k.solves[(t, r)]}
+                    f"{t}/{r}": {**k.metrics[(t, r)], **k.solves[(t, r)], **k.probabilistic.get((t, r), {})}
                     for (t, r) in k.metrics
                     if (t, r) in k.solves
                 },
@@ -133,6 +163,11 @@ def metrics_json(result: EvaluationResult, sequence: str) -> dict:
         ],
     )
     return json.loads(json.dumps(out, default=float).replace("NaN", "null"))
+
+
+def u_bins(k) -> int:
+    """K, the number of depth bins of a keyframe result's volumes."""
+    return int(next(iter(k.volumes.values())).shape[-1])
 
 
 def _depth_figure(result: EvaluationResult, keyframe_index: int, path: Path):
@@ -146,7 +181,7 @@ def _depth_figure(result: EvaluationResult, keyframe_index: int, path: Path):
     ]
     valid = k.gt > 0.1
     lo, hi = np.percentile(k.gt[valid], [2, 98]) if valid.any() else (0.5, 5.0)
-    fig, axes = plt.subplots(2, len(cols) + 1, figsize=(3.1 * (len(cols) + 1), 5.2))
+    fig, axes = plt.subplots(4, len(cols) + 1, figsize=(3.1 * (len(cols) + 1), 10.4))
     axes[0, 0].imshow(np.clip(k.image, 0, 1))
     axes[0, 0].set_title(f"keyframe {k.name}")
     im = axes[1, 0].imshow(np.where(valid, k.gt, np.nan), vmin=lo, vmax=hi, cmap="viridis")
@@ -158,9 +193,27 @@ def _depth_figure(result: EvaluationResult, keyframe_index: int, path: Path):
         l1 = k.metrics[bottom]["l1_rel"]
         axes[1, j].imshow(k.depths[bottom], vmin=lo, vmax=hi, cmap="viridis")
         axes[1, j].set_title(f"{title}: optimised\nL1-rel {l1:.3f}")
+    # Uncertainty beside the depth: each volume's std (m) and entropy (nats).
+    std_hi = max((float(np.nanpercentile(u["std"], 98)) for u in k.uncertainty.values()), default=1.0)
+    ims = {}
+    for j, (title, top, _) in enumerate(cols, start=1):
+        u = k.uncertainty.get(top[1]) if top is not None else None
+        if u is None:
+            continue
+        ims["std"] = axes[2, j].imshow(u["std"], vmin=0.0, vmax=max(std_hi, 1e-3), cmap="magma")
+        axes[2, j].set_title(f"{title}: std (m)")
+        ims["entropy"] = axes[3, j].imshow(
+            u["entropy"], vmin=0.0, vmax=float(np.log(u_bins(k))), cmap="magma"
+        )
+        axes[3, j].set_title(f"{title}: entropy (nats)")
     for ax in axes.ravel():
         ax.axis("off")
-    fig.colorbar(im, ax=axes, shrink=0.6, label="depth (m)")
+    fig.colorbar(im, ax=axes[:2], shrink=0.6, label="depth (m)")
+    for name, row in (("std", 2), ("entropy", 3)):
+        if name in ims:
+            fig.colorbar(
+                ims[name], ax=axes[row], shrink=0.8, label="std (m)" if name == "std" else "entropy (nats)"
+            )
     fig.savefig(path, dpi=80)
     plt.close(fig)
 
@@ -194,6 +247,67 @@ def _pdf_figure(result: EvaluationResult, config: fj.FusionConfig, path: Path):
     plt.close(fig)
 
 
+VOLUME_STYLE = {
+    "network": ("tab:red", "Network"),
+    "photometric": ("tab:green", "Photometric"),
+    "fused": ("tab:blue", "Fused"),
+}
+
+
+def _reliability_figure(result: EvaluationResult, path: Path):
+    """Accuracy against confidence (pooled over keyframes) of each volume's largest bin, and the diagonal."""
+    from .probabilistic import ece_from_sums, pool_probabilistic_sums
+
+    fig, ax = plt.subplots(figsize=(6.2, 4.6))
+    ax.plot([0, 1], [0, 1], color="0.6", ls="--", lw=1, label="calibrated")
+    for volume, (colour, label) in VOLUME_STYLE.items():
+        sums = [k.probabilistic_sums[volume] for k in result.keyframes if volume in k.probabilistic_sums]
+        if not sums:
+            continue
+        pooled = pool_probabilistic_sums(sums)["reliability"]
+        count = np.asarray(pooled["count"])
+        ok = count > 0
+        acc = np.asarray(pooled["correct"])[ok] / count[ok]
+        conf = np.asarray(pooled["confidence"])[ok] / count[ok]
+        e = ece_from_sums({k: np.asarray(v) for k, v in pooled.items()})
+        ax.plot(conf, acc, "o-", color=colour, ms=3, label=f"{label} (ECE {e:.3f})")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("confidence (largest bin probability)")
+    ax.set_ylabel("accuracy (GT in that bin)")
+    ax.set_title("reliability, all keyframes")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def _sparsification_figure(result: EvaluationResult, path: Path):
+    """Mean L1-rel of the remaining pixels against the fraction removed (by std, and the oracle)."""
+    from .probabilistic import SPARSIFICATION_STEPS
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    for row, (colour, label) in VOLUME_STYLE.items():
+        key = ("fusion", row)
+        curves = [k.sparsification[key] for k in result.keyframes if key in k.sparsification]
+        if not curves:
+            continue
+        by_std = np.nanmean([c["std"] for c in curves], axis=0)
+        oracle = np.nanmean([c["oracle"] for c in curves], axis=0)
+        a = np.nanmean(
+            [k.probabilistic[key]["ause_l1_rel"] for k in result.keyframes if key in k.probabilistic]
+        )
+        ax.plot(SPARSIFICATION_STEPS, by_std, color=colour, label=f"{label}, by std (AUSE {a:.3f})")
+        ax.plot(SPARSIFICATION_STEPS, oracle, color=colour, ls=":", label=f"{label}, oracle")
+    ax.set_xlabel("fraction of pixels removed (most uncertain first)")
+    ax.set_ylabel("L1-rel of the remaining pixels")
+    ax.set_title("sparsification (mean over keyframes)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
 def write_report(result: EvaluationResult, sequence: str, config: fj.FusionConfig, out_dir: Path) -> Path:
     """Write tables.md, metrics.json and the figures into ``out_dir`` atomically (``atomic_dir``)."""
     out_dir = Path(out_dir)
@@ -205,4 +319,6 @@ def write_report(result: EvaluationResult, sequence: str, config: fj.FusionConfi
             for j in picks:
                 _depth_figure(result, j, tmp / f"depth_keyframe{j:02d}.png")
             _pdf_figure(result, config, tmp / "pdfs.png")
+            _reliability_figure(result, tmp / "reliability.png")
+            _sparsification_figure(result, tmp / "sparsification.png")
     return out_dir

@@ -28,6 +28,13 @@ from fusion_jax.data import Frame
 
 from .metrics import average_metrics, depth_metrics, error_sums, pooled_metrics
 from .priors import PriorSource
+from .probabilistic import (
+    average_probabilistic,
+    pool_probabilistic_sums,
+    probabilistic_from_sums,
+    row_scores,
+    volume_scores,
+)
 
 # (table, row) -> (volume, regulariser, init, solver). The paper initialises the photometric-only
 # optimisation at the expected depth (its argmax is too noisy on textureless surfaces).
@@ -61,6 +68,12 @@ class KeyframeResult:
     depths: dict[tuple[str, str], np.ndarray]
     pixels: np.ndarray  # (4, 2) probe pixels (y, x)
     volumes: dict[str, np.ndarray]  # each volume's distributions at the probe pixels
+    # Per row: NLL, ECE, coverage, AUSE (eval/probabilistic.py); per volume: its poolable sums, and the
+    # std (m) and entropy (nats) maps; per row: its sparsification curves.
+    probabilistic: dict[tuple[str, str], dict[str, float]] = dataclasses.field(default_factory=dict)
+    probabilistic_sums: dict[str, dict] = dataclasses.field(default_factory=dict)
+    uncertainty: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
+    sparsification: dict[tuple[str, str], dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass
@@ -70,6 +83,7 @@ class EvaluationResult:
     wall_time_s: float
     prior: str
     lambda_normal: float | None = None
+    calibration: str = "paper"
     # Wall time of each stage, in seconds: network (priors), photometric (add_frame and the keyframe
     # policy's inlier test), warping (new keyframes from old volumes), extraction.
     stage_times_s: dict[str, float] = dataclasses.field(default_factory=dict)
@@ -89,14 +103,24 @@ class EvaluationResult:
         return [r for (t, r) in VARIANTS if t == table and all((t, r) in k.metrics for k in self.keyframes)]
 
     def table(self, name: str) -> dict[str, dict[str, float]]:
-        """Each row's metrics, averaged over keyframes."""
+        """Each row's metrics (depth and probabilistic), averaged over keyframes."""
         return {
-            row: average_metrics([k.metrics[(name, row)] for k in self.keyframes]) for row in self.rows(name)
+            row: average_metrics([k.metrics[(name, row)] for k in self.keyframes])
+            | average_probabilistic([k.probabilistic[(name, row)] for k in self.keyframes])
+            for row in self.rows(name)
         }
 
     def pooled(self, name: str) -> dict[str, dict[str, float]]:
-        """Each row's metrics over all valid pixels of all keyframes together."""
-        return {row: pooled_metrics([k.sums[(name, row)] for k in self.keyframes]) for row in self.rows(name)}
+        """Each row's metrics over all valid pixels of all keyframes together (AUSE: not poolable)."""
+        return {
+            row: pooled_metrics([k.sums[(name, row)] for k in self.keyframes])
+            | probabilistic_from_sums(
+                pool_probabilistic_sums(
+                    [k.probabilistic_sums[VARIANTS[(name, row)][0]] for k in self.keyframes]
+                )
+            )
+            for row in self.rows(name)
+        }
 
 
 class _Stopwatch:
@@ -132,8 +156,10 @@ class _Keyframe:
         constant = prior_source.constant(prior)
         image, pose = frame.image, frame.world_from_camera
         warp = "warping" if previous is not None else "photometric"
+        # The likelihood calibration (None: the paper's); the constant-prior baseline stays raw.
+        self.calibration = cal = prior_source.calibration
         self.states = {
-            "network": fj.init_keyframe(image, pose, prior, config),
+            "network": fj.init_keyframe(image, pose, prior, config, calibration=cal),
             "photometric": clock.run(
                 warp,
                 fj.init_keyframe,
@@ -143,6 +169,7 @@ class _Keyframe:
                 config,
                 previous=previous and previous.states["photometric"],
                 intrinsics=k,
+                calibration=cal,
             ),
             "fused": clock.run(
                 warp,
@@ -153,8 +180,9 @@ class _Keyframe:
                 config,
                 previous=previous and previous.states["fused"],
                 intrinsics=k,
+                calibration=cal,
             ),
-            "fused_nowarp": fj.init_keyframe(image, pose, prior, config),
+            "fused_nowarp": fj.init_keyframe(image, pose, prior, config, calibration=cal),
         }
         if constant is not None:
             self.states["constant"] = fj.init_keyframe(image, pose, constant, config)
@@ -173,11 +201,13 @@ class _Keyframe:
                 frame.world_from_camera,
                 frame.intrinsics,
                 self.config,
+                calibration=self.calibration,
             )
 
     def finish(self, pixels: np.ndarray) -> KeyframeResult:
         gt = self.frame.depth
         metrics, sums, depths, solves, cache = {}, {}, {}, {}, {}
+        scores, probabilistic, sparsification = {}, {}, {}
         for key, (volume, regulariser, init, solver) in VARIANTS.items():
             if volume not in self.states:
                 continue
@@ -197,6 +227,9 @@ class _Keyframe:
             depths[key], solves[key] = cache[spec]
             metrics[key] = depth_metrics(depths[key], gt)
             sums[key] = error_sums(depths[key], gt)
+            if volume not in scores:
+                scores[volume] = volume_scores(self.states[volume].probabilities, gt, self.config)
+            probabilistic[key], sparsification[key] = row_scores(scores[volume], depths[key], gt)
         for name in ("network", "photometric", "fused"):
             depths[("argmax", name)] = np.asarray(
                 fj.argmax_depth(self.states[name].probabilities, self.config)
@@ -214,6 +247,10 @@ class _Keyframe:
             depths,
             pixels,
             volumes,
+            probabilistic=probabilistic,
+            probabilistic_sums={v: sc["sums"] for v, sc in scores.items()},
+            uncertainty={v: {"std": sc["std"], "entropy": sc["entropy"]} for v, sc in scores.items()},
+            sparsification=sparsification,
         )
 
 
@@ -269,5 +306,10 @@ def evaluate_sequence(
     if current is not None and current.frames_fused >= 1:
         results.append(current.finish(pixels))
     return EvaluationResult(
-        results, len(frames), time.perf_counter() - start, prior_source.name, stage_times_s=clock.times
+        results,
+        len(frames),
+        time.perf_counter() - start,
+        prior_source.name,
+        stage_times_s=clock.times,
+        calibration=prior_source.calibration_name,
     )

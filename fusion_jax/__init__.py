@@ -5,6 +5,14 @@ in ``fusion_jax.network``, the evaluation and training CLIs in ``eval`` and ``tr
 """
 
 from ._bins import bin_depths, bin_edges, depth_to_bin
+from ._calibration import (
+    FusionCalibration,
+    calibrated_photometric_log_likelihood,
+    calibrated_prior,
+    calibrated_prior_log,
+    frame_weight,
+    fuse_warped,
+)
 from ._camera import Intrinsics, as_pose, backproject, relative_pose
 from ._config import FusionConfig
 from ._extraction import (
@@ -50,6 +58,7 @@ from ._uncertainty import depth_std, entropy
 __all__ = [
     "AbstractCoupling",
     "Extraction",
+    "FusionCalibration",
     "FusionConfig",
     "Intrinsics",
     "KeyframeDepth",
@@ -67,6 +76,9 @@ __all__ = [
     "bin_depths",
     "bin_edges",
     "box_sum_3x3",
+    "calibrated_photometric_log_likelihood",
+    "calibrated_prior",
+    "calibrated_prior_log",
     "constant_prior",
     "depth_std",
     "depth_to_bin",
@@ -78,6 +90,8 @@ __all__ = [
     "extraction_cost",
     "fuse",
     "fuse_log_likelihood",
+    "fuse_warped",
+    "frame_weight",
     "init_keyframe",
     "initial_depth",
     "inlier_fraction",

@@ -19,8 +19,10 @@ def safe_log(probabilities: Float[ArrayLike, "*shape"], config: FusionConfig) ->
 
 
 def fuse_log_likelihood(
-    probabilities: Float[ArrayLike, "H W K"], log_likelihood: Float[ArrayLike, "H W K"], config: FusionConfig
-) -> Float[Array, "H W K"]:
+    probabilities: Float[ArrayLike, "*shape K"],
+    log_likelihood: Float[ArrayLike, "*shape K"],
+    config: FusionConfig,
+) -> Float[Array, "*shape K"]:
     """softmax_k(log p_k + log l_k): multiply a (log) likelihood into a volume and renormalise.
 
     A NaN log-likelihood (from a NaN pose or intrinsics under a transformation, where the eager checks
@@ -31,9 +33,9 @@ def fuse_log_likelihood(
 
 
 def fuse(
-    probabilities_a: Float[ArrayLike, "H W K"],
-    probabilities_b: Float[ArrayLike, "H W K"],
+    probabilities_a: Float[ArrayLike, "*shape K"],
+    probabilities_b: Float[ArrayLike, "*shape K"],
     config: FusionConfig,
-) -> Float[Array, "H W K"]:
+) -> Float[Array, "*shape K"]:
     """p proportional to p_a p_b per ray (commutative; a uniform operand changes nothing)."""
     return fuse_log_likelihood(probabilities_a, safe_log(probabilities_b, config), config)

@@ -17,6 +17,12 @@ import jax.numpy as jnp
 import jaxlie
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from ._calibration import (
+    FusionCalibration,
+    calibrated_photometric_log_likelihood,
+    calibrated_prior,
+    fuse_warped,
+)
 from ._camera import Intrinsics, as_pose, relative_pose
 from ._checks import check_array
 from ._compile import jit
@@ -66,6 +72,14 @@ def check_state(state: KeyframeState, config: FusionConfig, name: str = "state")
     return state
 
 
+def _check_calibration(calibration) -> FusionCalibration | None:
+    if calibration is not None and not isinstance(calibration, FusionCalibration):
+        raise ValueError(
+            f"calibration: need a fusion_jax.FusionCalibration or None, got {type(calibration).__name__}"
+        )
+    return calibration
+
+
 def _check_intrinsics(intrinsics, name: str = "intrinsics") -> Intrinsics:
     if not isinstance(intrinsics, Intrinsics):
         raise ValueError(f"{name}: need a fusion_jax.Intrinsics, got {type(intrinsics).__name__}")
@@ -73,12 +87,17 @@ def _check_intrinsics(intrinsics, name: str = "intrinsics") -> Intrinsics:
 
 
 @jit
-def _init_keyframe(image, pose, prior, config, previous, intrinsics):
+def _init_keyframe(image, pose, prior, config, previous, intrinsics, calibration=None):
     probabilities = prior.probabilities / jnp.sum(prior.probabilities, axis=-1, keepdims=True)
+    if calibration is not None:  # the tempered, uniform-mixed prior (see _calibration.py)
+        probabilities = calibrated_prior(probabilities, calibration, config)
     if previous is not None:
         old_from_new = relative_pose(pose, previous.world_from_keyframe)
         warped = warp_distribution(previous.probabilities, intrinsics, old_from_new, config)
-        probabilities = fuse(probabilities, warped, config)
+        if calibration is not None:
+            probabilities = fuse_warped(probabilities, warped, calibration, config)
+        else:
+            probabilities = fuse(probabilities, warped, config)
     return KeyframeState(image, pose, probabilities, prior, jnp.asarray(0, jnp.int32))
 
 
@@ -90,8 +109,13 @@ def init_keyframe(
     *,
     previous: KeyframeState | None = None,
     intrinsics: Intrinsics | None = None,
+    calibration: FusionCalibration | None = None,
 ) -> KeyframeState:
-    """A new keyframe: the prior, fused with the previous keyframe's warped volume when one is given."""
+    """A new keyframe: the prior, fused with the previous keyframe's warped volume when one is given.
+
+    ``calibration``: a ``FusionCalibration`` whose prior part (temperature, uniform weight) is applied to
+    the prior's probabilities, and whose warp weight gamma to the warped volume; None (the default) keeps
+    the paper's raw prior and plain product."""
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
     prior = _check_prior(prior, config)
@@ -100,6 +124,8 @@ def init_keyframe(
         if intrinsics is None:
             raise ValueError("intrinsics: needed to warp the previous keyframe's volume, got None")
         _check_intrinsics(intrinsics)
+    if _check_calibration(calibration) is not None:
+        return _init_keyframe(image, pose, prior, config, previous, intrinsics, calibration)
     return _init_keyframe(image, pose, prior, config, previous, intrinsics)
 
 
@@ -119,18 +145,43 @@ def _add_frame(state, keyframe_normalised, reference_normalised, pose, intrinsic
     )
 
 
+@jit
+def _add_frame_calibrated(
+    state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
+):
+    reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
+    ssd, valid = normalised_cost_volume(
+        keyframe_normalised, reference_normalised, intrinsics, reference_from_keyframe, config
+    )
+    log_l = calibrated_photometric_log_likelihood(ssd, valid, state.frames_fused, calibration, config)
+    probabilities = fuse_log_likelihood(state.probabilities, log_l, config)
+    return eqx.tree_at(
+        lambda s: (s.probabilities, s.frames_fused), state, (probabilities, state.frames_fused + 1)
+    )
+
+
 def add_frame(
     state: KeyframeState,
     image: Float[ArrayLike, "H W 3"],
     world_from_camera,
     intrinsics: Intrinsics,
     config: FusionConfig,
+    *,
+    calibration: FusionCalibration | None = None,
 ) -> KeyframeState:
-    """Fuse one reference frame's photometric likelihood into the keyframe volume."""
+    """Fuse one reference frame's photometric likelihood into the keyframe volume.
+
+    ``calibration``: a ``FusionCalibration`` whose photometric part (temperature, outlier weight, frame
+    weight w (n + 1)^-beta for the keyframe's n-th frame) replaces softmax(-SSD / T); None (the default)
+    is the paper's likelihood with ``config.photometric_temperature``."""
     check_state(state, config)
     _check_intrinsics(intrinsics)
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
+    if _check_calibration(calibration) is not None:
+        return _add_frame_calibrated(
+            state, _normalise(state.image), _normalise(image), pose, intrinsics, config, calibration
+        )
     return _add_frame(state, _normalise(state.image), _normalise(image), pose, intrinsics, config)
 
 

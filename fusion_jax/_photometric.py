@@ -110,12 +110,17 @@ def normalised_cost_volume(
 
 
 def photometric_logits(
-    ssd: Float[ArrayLike, "H W K"], valid: Bool[ArrayLike, "H W K"], config: FusionConfig
-) -> Float[Array, "H W K"]:
+    ssd: Float[ArrayLike, "*shape K"],
+    valid: Bool[ArrayLike, "*shape K"],
+    config: FusionConfig,
+    temperature: Float[ArrayLike, ""] | float | None = None,
+) -> Float[Array, "*shape K"]:
     """-SSD_k / T per bin, with the neutral value (the ray's log-mean likelihood over its valid bins)
     for invalid bins and 0 for rays with no valid bin: the photometric log-likelihood up to a per-ray
-    constant, which fusion's renormalisation removes (so the mapper skips the log-softmax)."""
-    logits = -ssd / config.photometric_temperature
+    constant, which fusion's renormalisation removes (so the mapper skips the log-softmax).
+
+    T is ``config.photometric_temperature`` unless ``temperature`` (e.g. a traced, fitted value) is given."""
+    logits = -ssd / (config.photometric_temperature if temperature is None else temperature)
     count = jnp.sum(valid, axis=-1, keepdims=True)
     log_mean = jax.nn.logsumexp(jnp.where(valid, logits, _NEG), axis=-1, keepdims=True) - jnp.log(
         jnp.maximum(count, 1)
@@ -125,7 +130,10 @@ def photometric_logits(
 
 
 def photometric_log_likelihood(
-    ssd: Float[ArrayLike, "H W K"], valid: Bool[ArrayLike, "H W K"], config: FusionConfig
-) -> Float[Array, "H W K"]:
+    ssd: Float[ArrayLike, "*shape K"],
+    valid: Bool[ArrayLike, "*shape K"],
+    config: FusionConfig,
+    temperature: Float[ArrayLike, ""] | float | None = None,
+) -> Float[Array, "*shape K"]:
     """log p_RF = log softmax_k(-SSD_k / T), with the neutral factor for invalid bins and rays."""
-    return jax.nn.log_softmax(photometric_logits(ssd, valid, config), axis=-1)
+    return jax.nn.log_softmax(photometric_logits(ssd, valid, config, temperature), axis=-1)

@@ -13,7 +13,7 @@ from ._bins import bin_depths
 from ._config import FusionConfig
 
 
-def _normalised(probabilities: Float[Array, "*shape K"]) -> Float[Array, "*shape K"]:
+def _normalised(probabilities: Float[ArrayLike, "*shape K"]) -> Float[Array, "*shape K"]:
     p = jnp.clip(jnp.asarray(probabilities), 0.0, None)
     return p / jnp.maximum(jnp.sum(p, axis=-1, keepdims=True), 1e-30)
 

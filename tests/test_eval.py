@@ -86,8 +86,11 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
     }.items():
         for row in rows:
             m = metrics[table][row]
-            assert set(m) == {"l1_rel", "l2_rel", "rmse", "delta1", "rmse_log", "keyframes", "failed"}
+            assert set(m) >= {"l1_rel", "l2_rel", "rmse", "delta1", "rmse_log", "keyframes", "failed"}
+            assert set(m) >= {"nll", "nll_kde", "ece", "coverage50", "coverage90", "ause_l1_rel"}
             assert 0 <= m["l1_rel"] < 5 and 0 <= m["delta1"] <= 1
+            assert 0 < m["nll"] < 28 and 0 <= m["ece"] <= 1 and 0 <= m["coverage50"] <= m["coverage90"] <= 1
+            assert m["ause_l1_rel"] >= -1e-9  # the oracle is the best ranking
             assert m["keyframes"] == metrics["keyframes"] and m["failed"] == 0
             for k in metrics["per_keyframe"]:
                 solve = k["rows"][f"{table}/{row}"]
@@ -101,7 +104,15 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
     assert "pooled" in metrics
     assert "## Table 1: fusion" in (folder / "tables.md").read_text()
     pngs = sorted(folder.glob("*.png"))
-    assert {p.name for p in pngs} >= {"pdfs.png", "depth_keyframe00.png"}
+    assert {p.name for p in pngs} >= {
+        "pdfs.png",
+        "depth_keyframe00.png",
+        "reliability.png",
+        "sparsification.png",
+    }
+    assert metrics["calibration"].startswith("fitted") or metrics["calibration"] == "paper"
+    assert "## Table 4: probabilistic scores" in (folder / "tables.md").read_text()
+    assert set(metrics["per_keyframe"][0]["rows"]["fusion/fused"]) >= {"nll", "coverage90", "ause_l1_rel"}
     for p in pngs:
         img = cv2.imread(str(p))
         assert img is not None and img.shape[0] > 200 and img.shape[1] > 400

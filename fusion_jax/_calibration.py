@@ -1,0 +1,173 @@
+"""Calibrated likelihoods for the fusion: a tempered prior with a uniform floor, and a tempered,
+outlier-robust, dependence-discounted photometric term.
+
+The paper multiplies the network's distribution by one photometric likelihood per reference frame,
+
+    p(k | u) proportional to p_net(k) prod_n softmax_k(-SSD_nk / T),
+
+which treats the network as calibrated and the frames' errors as independent. Neither holds: the same
+keyframe patch is compared with every frame, and a specular or occluded patch is wrong in all of them.
+``FusionCalibration`` replaces each factor by a fitted one:
+
+    prior:        q(k)    = (1 - alpha) softmax_k(log p_net(k) / tau) + alpha / K
+    frame n:      l_n(k)  = (1 - eps) softmax_k(-SSD_nk / T) + eps / K          (invalid bins: neutral)
+    fusion:       log p(k) = log q(k) + gamma log p_warp(k) + sum_n w_n log l_n(k) + const,
+                  w_n = w (n + 1)^(-beta)
+
+with n = 0 for the first reference frame fused into the keyframe. tau > 1 flattens an overconfident
+network, alpha bounds its log loss at log(K / alpha), eps bounds what one frame can rule out, and
+w, beta discount the frames' mutual dependence (beta = 0: a constant weight; beta = 1/2: 1 / sqrt(n + 1)),
+and gamma weights the previous keyframe's warped volume p_warp (which holds the same network's prior
+and the same scene's photometric evidence again).
+
+Every parameter is a float leaf of the pytree, so sweeping or differentiating them (``train/
+calibrate_fusion.py`` fits them with optax through these functions) never recompiles. ``paper()`` gives
+tau = 1, alpha = 0, T = 2 (``FusionConfig.photometric_temperature``), eps = 0, w = 1, beta = 0, gamma = 1:
+the paper's model. The mapper's default (``calibration=None``) runs the original code path, bit-identical
+to it.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from ._config import FusionConfig
+from ._fusion import fuse_log_likelihood, safe_log
+from ._photometric import photometric_log_likelihood
+
+FIELDS = (
+    "prior_temperature",
+    "prior_uniform_weight",
+    "photometric_temperature",
+    "photometric_outlier_weight",
+    "frame_weight",
+    "frame_discount",
+    "warp_weight",
+)
+
+
+class FusionCalibration(eqx.Module):
+    """The fitted likelihood parameters (see the module docstring); every field a float scalar leaf."""
+
+    prior_temperature: Float[Array, ""]
+    prior_uniform_weight: Float[Array, ""]
+    photometric_temperature: Float[Array, ""]
+    photometric_outlier_weight: Float[Array, ""]
+    frame_weight: Float[Array, ""]
+    frame_discount: Float[Array, ""]
+    warp_weight: Float[Array, ""]
+
+    def __init__(
+        self,
+        prior_temperature=1.0,
+        prior_uniform_weight=0.0,
+        photometric_temperature=2.0,
+        photometric_outlier_weight=0.0,
+        frame_weight=1.0,
+        frame_discount=0.0,
+        warp_weight=1.0,
+    ):
+        self.prior_temperature = jnp.asarray(prior_temperature, jnp.float32)
+        self.prior_uniform_weight = jnp.asarray(prior_uniform_weight, jnp.float32)
+        self.photometric_temperature = jnp.asarray(photometric_temperature, jnp.float32)
+        self.photometric_outlier_weight = jnp.asarray(photometric_outlier_weight, jnp.float32)
+        self.frame_weight = jnp.asarray(frame_weight, jnp.float32)
+        self.frame_discount = jnp.asarray(frame_discount, jnp.float32)
+        self.warp_weight = jnp.asarray(warp_weight, jnp.float32)
+
+    @classmethod
+    def paper(cls, config: FusionConfig | None = None) -> FusionCalibration:
+        """The paper's model: the raw network, softmax(-SSD / T) with the config's T, independent frames."""
+        t = 2.0 if config is None else config.photometric_temperature
+        return cls(photometric_temperature=t)
+
+    def to_dict(self) -> dict[str, float]:
+        """Plain floats (for JSON, e.g. a checkpoint's metadata)."""
+        return {k: float(getattr(self, k)) for k in FIELDS}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> FusionCalibration:
+        """The inverse of ``to_dict``; raises ValueError on an unknown or out-of-range value."""
+        unknown = set(values) - set(FIELDS)
+        if unknown:
+            raise ValueError(f"unknown calibration fields: {', '.join(sorted(unknown))}")
+        c = cls(**{k: float(v) for k, v in values.items()})
+        c.check()
+        return c
+
+    def check(self) -> None:
+        """Raise ValueError unless tau, T, w > 0, alpha, eps in [0, 1) and beta >= 0 (concrete values)."""
+        v = self.to_dict()
+        for k in ("prior_temperature", "photometric_temperature", "frame_weight", "warp_weight"):
+            if not v[k] > 0:
+                raise ValueError(f"calibration {k} must be > 0, got {v[k]}")
+        for k in ("prior_uniform_weight", "photometric_outlier_weight"):
+            if not 0.0 <= v[k] < 1.0:
+                raise ValueError(f"calibration {k} must be in [0, 1), got {v[k]}")
+        if not v["frame_discount"] >= 0:
+            raise ValueError(f"calibration frame_discount must be >= 0, got {v['frame_discount']}")
+
+
+def _mix_uniform(log_p: Float[Array, "*shape K"], weight: Float[ArrayLike, ""]) -> Float[Array, "*shape K"]:
+    """log((1 - a) p + a / K), and exactly log p when a = 0 (both branches finite: no NaN gradients)."""
+    k = log_p.shape[-1]
+    safe = jnp.maximum(weight, 1e-30)
+    mixed = jnp.logaddexp(jnp.log1p(-weight) + log_p, jnp.log(safe) - jnp.log(k))
+    return jnp.where(weight > 0, mixed, log_p)
+
+
+def calibrated_prior_log(
+    probabilities: Float[ArrayLike, "*shape K"], calibration: FusionCalibration, config: FusionConfig
+) -> Float[Array, "*shape K"]:
+    """log q = log((1 - alpha) softmax(log p / tau) + alpha / K), p floored at config.probability_floor."""
+    log_q = jax.nn.log_softmax(safe_log(probabilities, config) / calibration.prior_temperature, axis=-1)
+    return _mix_uniform(log_q, calibration.prior_uniform_weight)
+
+
+def calibrated_prior(
+    probabilities: Float[ArrayLike, "*shape K"], calibration: FusionCalibration, config: FusionConfig
+) -> Float[Array, "*shape K"]:
+    """The calibrated prior distribution q (each ray sums to 1)."""
+    return jnp.exp(calibrated_prior_log(probabilities, calibration, config))
+
+
+def fuse_warped(
+    probabilities: Float[ArrayLike, "H W K"],
+    warped: Float[ArrayLike, "H W K"],
+    calibration: FusionCalibration,
+    config: FusionConfig,
+) -> Float[Array, "H W K"]:
+    """p proportional to q p_warp^gamma per ray (``fuse`` when gamma = 1)."""
+    return fuse_log_likelihood(probabilities, calibration.warp_weight * safe_log(warped, config), config)
+
+
+def frame_weight(frame_index: Int[ArrayLike, ""], calibration: FusionCalibration) -> Float[Array, ""]:
+    """w_n = w (n + 1)^(-beta): the weight of the n-th (0-based) reference frame's log-likelihood."""
+    n = jnp.asarray(frame_index, jnp.float32)
+    return calibration.frame_weight * jnp.power(n + 1.0, -calibration.frame_discount)
+
+
+def calibrated_photometric_log_likelihood(
+    ssd: Float[ArrayLike, "*shape K"],
+    valid: Bool[ArrayLike, "*shape K"],
+    frame_index: Int[ArrayLike, ""],
+    calibration: FusionCalibration,
+    config: FusionConfig,
+) -> Float[Array, "*shape K"]:
+    """w_n log((1 - eps) softmax(-SSD / T) + eps / K), with the neutral factor for invalid bins and rays."""
+    log_l = photometric_log_likelihood(ssd, valid, config, calibration.photometric_temperature)
+    log_l = _mix_uniform(log_l, calibration.photometric_outlier_weight)
+    return frame_weight(frame_index, calibration) * log_l
+
+
+__all__ = [
+    "FusionCalibration",
+    "calibrated_photometric_log_likelihood",
+    "calibrated_prior",
+    "calibrated_prior_log",
+    "frame_weight",
+    "fuse_warped",
+]

@@ -1,0 +1,102 @@
+"""The fusion calibration: the paper's values reproduce the mapper, and the fit recovers known values."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fusion_jax as fj
+from train.calibrate_fusion import Samples, fit_calibration, nll_summary
+
+CONFIG = fj.FusionConfig(width=32, height=24, num_bins=16)
+
+
+def test_paper_calibration_matches_the_default_mapper():
+    rng = np.random.default_rng(0)
+    k = fj.Intrinsics(fx=27.0, fy=27.0, cx=15.5, cy=11.5)
+    image = jnp.asarray(rng.uniform(size=(24, 32, 3)), jnp.float32)
+    reference = jnp.roll(image, 1, axis=1)
+    pose = np.eye(4)
+    pose[0, 3] = -0.1
+    logits = jnp.asarray(rng.normal(size=(24, 32, 16)), jnp.float32)
+    prior = fj.Prior(jax.nn.softmax(logits), fj.uniform_prior(CONFIG).normals, jnp.zeros((24, 32)))
+    paper = fj.FusionCalibration.paper(CONFIG)
+    a = fj.init_keyframe(image, np.eye(4), prior, CONFIG)
+    b = fj.init_keyframe(image, np.eye(4), prior, CONFIG, calibration=paper)
+    for _ in range(2):
+        a = fj.add_frame(a, reference, pose, k, CONFIG)
+        b = fj.add_frame(b, reference, pose, k, CONFIG, calibration=paper)
+    np.testing.assert_allclose(np.asarray(a.probabilities), np.asarray(b.probabilities), atol=1e-5)
+    # The next keyframe, fused with the warped volume: the same with gamma = 1; gamma = 0 ignores it.
+    a2 = fj.init_keyframe(reference, pose, prior, CONFIG, previous=a, intrinsics=k)
+    b2 = fj.init_keyframe(reference, pose, prior, CONFIG, previous=b, intrinsics=k, calibration=paper)
+    np.testing.assert_allclose(np.asarray(a2.probabilities), np.asarray(b2.probabilities), atol=1e-5)
+    off = fj.FusionCalibration(warp_weight=1e-6)
+    c2 = fj.init_keyframe(reference, pose, prior, CONFIG, previous=a, intrinsics=k, calibration=off)
+    np.testing.assert_allclose(np.asarray(c2.probabilities), np.asarray(prior.probabilities), atol=1e-4)
+    # A tempered prior is flatter; a fitted calibration changes the fused volume.
+    hot = fj.FusionCalibration(prior_temperature=4.0, prior_uniform_weight=0.1, photometric_temperature=8.0)
+    c = fj.init_keyframe(image, np.eye(4), prior, CONFIG, calibration=hot)
+    assert float(jnp.mean(fj.entropy(c.probabilities))) > float(jnp.mean(fj.entropy(a.probabilities))) - 1e-3
+    assert float(jnp.min(c.probabilities)) >= 0.1 / 16 - 1e-7  # the uniform mixture is a floor
+    assert int(fj.add_frame(c, reference, pose, k, CONFIG, calibration=hot).frames_fused) == 1
+
+
+def test_calibration_values_round_trip_and_are_checked():
+    c = fj.FusionCalibration(2.0, 0.05, 7.0, 0.1, 0.5, 0.5, 0.7)
+    assert fj.FusionCalibration.from_dict(c.to_dict()).to_dict() == pytest.approx(c.to_dict())
+    assert float(fj.frame_weight(3, c)) == pytest.approx(0.5 / 2.0)  # w (n + 1)^-beta = 0.5 / sqrt(4)
+    with pytest.raises(ValueError, match="prior_temperature"):
+        fj.FusionCalibration.from_dict({"prior_temperature": 0.0})
+    with pytest.raises(ValueError, match="unknown"):
+        fj.FusionCalibration.from_dict({"temperature": 1.0})
+    state = fj.init_keyframe(np.zeros((24, 32, 3)), np.eye(4), fj.uniform_prior(CONFIG), CONFIG)
+    k = fj.Intrinsics(27.0, 27.0, 15.5, 11.5)
+    # A wrong type: the mapper's ValueError, or the suite's runtime type check before it.
+    with pytest.raises((ValueError, TypeError), match="calibration"):
+        fj.add_frame(state, np.zeros((24, 32, 3)), np.eye(4), k, CONFIG, calibration={})
+
+
+def _synthetic_samples(true: fj.FusionCalibration, n=3000, frames=3, k=16, seed=0) -> Samples:
+    """Random network logits and SSDs; GT bins drawn from the fused model with the ``true`` values."""
+    rng = np.random.default_rng(seed)
+    prior = np.asarray(jax.nn.softmax(jnp.asarray(rng.normal(0, 2.0, (n, k)), jnp.float32)))
+    ssd = rng.gamma(2.0, 3.0, (frames, n, k)).astype(np.float32)
+    valid = np.ones((frames, n, k), bool)
+    log_p = np.asarray(fj.calibrated_prior_log(prior, true, CONFIG))
+    for f in range(frames):
+        log_p = log_p + np.asarray(
+            fj.calibrated_photometric_log_likelihood(
+                jnp.asarray(ssd[f]), jnp.asarray(valid[f]), f, true, CONFIG
+            )
+        )
+    log_p = log_p.astype(np.float64)
+    p = np.exp(log_p - log_p.max(-1, keepdims=True))
+    cdf = np.cumsum(p / p.sum(-1, keepdims=True), axis=-1)
+    gt_bin = np.minimum(np.sum(cdf < rng.uniform(size=(n, 1)), axis=-1), k - 1)  # inverse-CDF draws
+    depths = np.asarray(fj.bin_depths(CONFIG))
+    return Samples(prior, ssd, valid, gt_bin.astype(np.int32), depths[gt_bin])
+
+
+def test_fit_recovers_known_temperatures():
+    true = fj.FusionCalibration(prior_temperature=2.5, photometric_temperature=6.0)
+    samples = _synthetic_samples(true)
+    # Only the last fused volume's NLL is the likelihood of these GT draws: fit it alone.
+    fitted, history = fit_calibration(
+        samples,
+        CONFIG,
+        ("prior_temperature", "photometric_temperature"),
+        steps=150,
+        learning_rate=0.1,
+        loss_weights=(0.0, 0.0, 0.0),
+        last_fused_weight=1.0,
+    )
+    assert history[-1] < history[0]
+    assert float(fitted.prior_temperature) == pytest.approx(2.5, rel=0.15)
+    assert float(fitted.photometric_temperature) == pytest.approx(6.0, rel=0.15)
+    # The truth scores better than the paper's values on fresh draws.
+    fresh = _synthetic_samples(true, seed=1)
+    assert (
+        nll_summary(fitted, fresh, CONFIG)["fused_last"]
+        < nll_summary(fj.FusionCalibration.paper(CONFIG), fresh, CONFIG)["fused_last"]
+    )

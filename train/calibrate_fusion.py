@@ -1,0 +1,570 @@
+"""`python -m train.calibrate_fusion CKPT`: fit the fusion's likelihood calibration on real non-TUM data.
+
+Fits a ``fusion_jax.FusionCalibration`` (prior temperature and uniform weight; photometric temperature,
+outlier weight and frame-dependence discount) by minimising the ground-truth NLL (-log p of the bin
+holding the GT depth) of the fused volume and of each input, on keyframes of
+
+- ``../shared/data/hololens/dvmvs_000`` (HoloLens 2, 373 frames; the network never saw it), and
+- ``../shared/data/7scenes/redkitchen_even500`` frames 450-499 (the network's held-out 10 %; its
+  training frames 0-449 are left out, because the network is overconfident-but-right there),
+
+never on TUM. A keyframe every ``--every`` frames is fused with the following ``--following`` frames.
+The per-frame SSD volumes and validity are computed once at ``--pixels`` random valid-GT pixels per
+keyframe (the parameters only enter after the cost volume), with the shipped network's prior; then Adam
+(optax) on log/logit-parameterised values minimises the mean NLL through the very functions
+``fj.add_frame`` and ``fj.init_keyframe`` run (``calibrated_prior``,
+``calibrated_photometric_log_likelihood``, ``fuse_log_likelihood``), averaged over n = 1..F fused frames.
+
+The last ``--holdout`` fraction of each sequence's keyframes is held out: the report gives their NLL,
+coverage and the L1-rel of full-resolution mapper runs (argmax and normal-regularised extraction) before
+(the paper's model) and after. Several frame-dependence models are fitted and the one with the lowest
+held-out fused NLL is stored under ``fusion_calibration`` in the checkpoint's metadata (atomically).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jaxlie
+import numpy as np
+import optax
+
+import fusion_jax as fj
+from fusion_jax._calibration import FIELDS
+from fusion_jax.data import DataError, load_dvmvs, load_sevenscenes
+from fusion_jax.network import CheckpointError, PriorNetwork, load_checkpoint, save_checkpoint
+
+POSITIVE = ("prior_temperature", "photometric_temperature", "frame_weight", "frame_discount", "warp_weight")
+UNIT = ("prior_uniform_weight", "photometric_outlier_weight")
+# Which parameters each candidate model fits (the rest stay at the paper's values).
+MODELS = {
+    "temperatures": ("prior_temperature", "photometric_temperature"),
+    "temperatures+mixtures": (
+        "prior_temperature",
+        "prior_uniform_weight",
+        "photometric_temperature",
+        "photometric_outlier_weight",
+    ),
+    "mixtures+constant_frame_weight": (
+        "prior_temperature",
+        "prior_uniform_weight",
+        "photometric_temperature",
+        "photometric_outlier_weight",
+        "frame_weight",
+    ),
+    "mixtures+frame_discount": (
+        "prior_temperature",
+        "prior_uniform_weight",
+        "photometric_temperature",
+        "photometric_outlier_weight",
+        "frame_discount",
+    ),
+    "mixtures+weight+discount": (
+        "prior_temperature",
+        "prior_uniform_weight",
+        "photometric_temperature",
+        "photometric_outlier_weight",
+        "frame_weight",
+        "frame_discount",
+    ),
+}
+
+
+@dataclasses.dataclass
+class Samples:
+    """Pixels of many keyframes stacked: prior (P, K), ssd and valid (F, P, K), the GT bin (P,)."""
+
+    prior: np.ndarray
+    ssd: np.ndarray
+    valid: np.ndarray
+    gt_bin: np.ndarray
+    gt: np.ndarray
+    warped: np.ndarray | None = None  # (P, K): the previous keyframe's volume warped here, if any
+    pixels: tuple | None = None  # (ys, xs) while collecting; not stored
+
+    @staticmethod
+    def concatenate(parts: list[Samples]) -> Samples:
+        warped = [p.warped for p in parts]
+        return Samples(
+            np.concatenate([p.prior for p in parts]),
+            np.concatenate([p.ssd for p in parts], axis=1),
+            np.concatenate([p.valid for p in parts], axis=1),
+            np.concatenate([p.gt_bin for p in parts]),
+            np.concatenate([p.gt for p in parts]),
+            None if any(w is None for w in warped) else np.concatenate(warped),
+        )
+
+    def subset(self, count: int, seed: int = 0) -> Samples:
+        n = len(self.gt)
+        if count >= n:
+            return self
+        i = np.sort(np.random.default_rng(seed).choice(n, count, replace=False))
+        w = None if self.warped is None else self.warped[i]
+        return Samples(self.prior[i], self.ssd[:, i], self.valid[:, i], self.gt_bin[i], self.gt[i], w)
+
+
+@functools.partial(jax.jit, static_argnums=5)
+def _cost_volume(keyframe, reference, world_from_keyframe, world_from_reference, intrinsics, config):
+    se3 = jaxlie.SE3.from_matrix
+    rel = fj.relative_pose(se3(world_from_keyframe), se3(world_from_reference))
+    return fj.photometric_cost_volume(keyframe, reference, intrinsics, rel, config)
+
+
+@functools.partial(jax.jit, static_argnums=4)
+def _warp(probabilities, world_from_old, world_from_new, intrinsics, config):
+    se3 = jaxlie.SE3.from_matrix
+    old_from_new = fj.relative_pose(se3(world_from_new), se3(world_from_old))
+    return fj.warp_distribution(probabilities, intrinsics, old_from_new, config)
+
+
+def warp_samples(frames, start, previous, following, network, config, cal, pixels, rng) -> Samples | None:
+    """``keyframe_samples`` of the keyframe at ``start`` plus the warped volume of the keyframe at
+    ``previous`` after it fused its ``following`` frames with ``cal`` (as the mapper's keyframe chain)."""
+    old = frames[previous]
+    state = fj.init_keyframe(
+        old.image, old.world_from_camera, network.predict(old.image), config, calibration=cal
+    )
+    for f in frames[previous + 1 : previous + 1 + following]:
+        state = fj.add_frame(state, f.image, f.world_from_camera, old.intrinsics, config, calibration=cal)
+    kf = frames[start]
+    warped = _warp(state.probabilities, old.world_from_camera, kf.world_from_camera, kf.intrinsics, config)
+    s = keyframe_samples(
+        frames, start, following, network.predict(kf.image).probabilities, config, pixels, rng
+    )
+    if s is None:
+        return None
+    ys, xs = s.pixels
+    return dataclasses.replace(s, warped=np.asarray(warped)[ys, xs], pixels=None)
+
+
+def keyframe_samples(frames, start, following, prior_probabilities, config, pixels, rng) -> Samples | None:
+    """The prior and each following frame's SSD/validity at ``pixels`` random pixels with valid GT."""
+    kf = frames[start]
+    ok = (kf.depth > config.min_depth) & (kf.depth <= config.max_depth)
+    ys, xs = np.nonzero(ok)
+    if len(ys) < pixels:
+        return None
+    pick = rng.choice(len(ys), pixels, replace=False)
+    ys, xs = ys[pick], xs[pick]
+    ssds, valids = [], []
+    for f in frames[start + 1 : start + 1 + following]:
+        ssd, valid = _cost_volume(
+            kf.image, f.image, kf.world_from_camera, f.world_from_camera, kf.intrinsics, config
+        )
+        ssds.append(np.asarray(ssd)[ys, xs])
+        valids.append(np.asarray(valid)[ys, xs])
+    gt = kf.depth[ys, xs]
+    return Samples(
+        np.asarray(prior_probabilities)[ys, xs],
+        np.stack(ssds),
+        np.stack(valids),
+        np.asarray(fj.depth_to_bin(gt, config)),
+        gt,
+        pixels=(ys, xs),
+    )
+
+
+def volumes(cal: fj.FusionCalibration, s, config: fj.FusionConfig):
+    """Log-probabilities of the GT bin: prior (P,), photometric-only and fused after each frame (F, P).
+
+    Runs exactly the mapper's arithmetic: init_keyframe's calibrated prior, then per frame n
+    fuse_log_likelihood(volume, calibrated_photometric_log_likelihood(SSD_n, valid_n, n))."""
+    prior, ssd, valid, gt_bin = s[:4]
+    q = fj.calibrated_prior(prior / jnp.sum(prior, -1, keepdims=True), cal, config)
+    if len(s) > 4:  # the previous keyframe's warped volume, as init_keyframe(previous=...) fuses it
+        q = fj.fuse_warped(q, s[4], cal, config)
+    uniform = jnp.full_like(q, 1.0 / config.num_bins)
+
+    def step(carry, inputs):
+        fused, photo = carry
+        n, ssd_n, valid_n = inputs
+        log_l = fj.calibrated_photometric_log_likelihood(ssd_n, valid_n, n, cal, config)
+        fused = fj.fuse_log_likelihood(fused, log_l, config)
+        photo = fj.fuse_log_likelihood(photo, log_l, config)
+        return (fused, photo), (pick(fused, gt_bin), pick(photo, gt_bin))
+
+    frames = jnp.arange(ssd.shape[0])
+    _, (fused, photo) = jax.lax.scan(step, (q, uniform), (frames, ssd, valid))
+    return pick(q, gt_bin), photo, fused
+
+
+def pick(p, gt_bin):
+    return jnp.log(jnp.maximum(jnp.take_along_axis(p, gt_bin[:, None], axis=-1)[:, 0], 1e-12))
+
+
+def nll_summary(cal, s: Samples, config) -> dict[str, float]:
+    """Held-out NLLs: network, photometric and fused (mean over n = 1..F, and after all F frames)."""
+    lp, lph, lf = jax.jit(volumes, static_argnums=2)(cal, _arrays(s), config)
+    return {
+        "network": float(-jnp.mean(lp)),
+        "photometric": float(-jnp.mean(lph)),
+        "fused": float(-jnp.mean(lf)),
+        "photometric_last": float(-jnp.mean(lph[-1])),
+        "fused_last": float(-jnp.mean(lf[-1])),
+    }
+
+
+def _arrays(s: Samples):
+    out = (jnp.asarray(s.prior), jnp.asarray(s.ssd), jnp.asarray(s.valid), jnp.asarray(s.gt_bin))
+    return out + ((jnp.asarray(s.warped),) if s.warped is not None else ())
+
+
+def _to_raw(cal: fj.FusionCalibration, free) -> dict[str, jax.Array]:
+    raw = {}
+    for k in free:
+        v = jnp.asarray(getattr(cal, k), jnp.float32)
+        if k == "frame_discount":
+            v = jnp.maximum(v, 0.05)  # start off the boundary beta = 0
+        if k in UNIT:
+            v = jnp.clip(v, 1e-2, 0.999)  # start off the boundary 0
+        raw[k] = jnp.log(v) if k in POSITIVE else jnp.log(v) - jnp.log1p(-v)
+    return raw
+
+
+def _from_raw(raw, base: fj.FusionCalibration) -> fj.FusionCalibration:
+    values = {k: getattr(base, k) for k in FIELDS}
+    for k, v in raw.items():
+        values[k] = jnp.exp(v) if k in POSITIVE else jax.nn.sigmoid(v)
+    return fj.FusionCalibration(**values)
+
+
+def fit_calibration(
+    samples: Samples,
+    config: fj.FusionConfig,
+    free: tuple[str, ...],
+    *,
+    init: fj.FusionCalibration | None = None,
+    steps: int = 300,
+    learning_rate: float = 0.1,
+    loss_weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
+    last_fused_weight: float = 0.0,
+    log=None,
+) -> tuple[fj.FusionCalibration, list[float]]:
+    """Adam (cosine-decayed step) on the log/logit of the ``free`` parameters, minimising
+    w_fused NLL(fused) + w_net NLL(prior) + w_photo NLL(photometric-only) + w_last NLL(fused after F)
+    (fused and photometric NLL averaged over n = 1..F frames). Returns the fitted calibration and the
+    loss history."""
+    base = init or fj.FusionCalibration.paper(config)
+    data = _arrays(samples)
+    wf, wn, wp = loss_weights
+
+    def loss_fn(raw):
+        lp, lph, lf = volumes(_from_raw(raw, base), data, config)
+        return -(
+            wf * jnp.mean(lf) + wn * jnp.mean(lp) + wp * jnp.mean(lph) + last_fused_weight * jnp.mean(lf[-1])
+        )
+
+    opt = optax.adam(optax.cosine_decay_schedule(learning_rate, steps, alpha=0.05))
+    raw = _to_raw(base, free)
+    state = opt.init(raw)
+
+    @jax.jit
+    def step(raw, state):
+        loss, g = jax.value_and_grad(loss_fn)(raw)
+        updates, state = opt.update(g, state)
+        return optax.apply_updates(raw, updates), state, loss
+
+    history = []
+    for i in range(steps):
+        raw, state, loss = step(raw, state)
+        history.append(float(loss))
+        if log and (i % 50 == 0 or i == steps - 1):
+            values = {k: round(v, 4) for k, v in _from_raw(raw, base).to_dict().items()}
+            log(f"  step {i:4d} loss {float(loss):.4f} {time.strftime('%H:%M:%S')} " + json.dumps(values))
+    return _from_raw(raw, base), history
+
+
+def load_sources(args, config):
+    """(name, frames) of each calibration sequence (never TUM)."""
+    sources = []
+    if args.hololens:
+        sources.append(("hololens/dvmvs_000", load_dvmvs(args.hololens, config=config).frames))
+    if args.sevenscenes:
+        frames = load_sevenscenes(args.sevenscenes, config=config).frames
+        sources.append(("7scenes/redkitchen frames 450-499", frames[450:]))
+    for name, _ in sources:
+        if "tum" in name.lower():
+            raise DataError(f"{name}: TUM sequences are for evaluation only, never for calibration")
+    return sources
+
+
+def mapper_l1(frames, start, following, prior, config, cal, lambda_normal):
+    """L1-rel of full-resolution mapper runs on one keyframe: argmax and extracted depth per volume."""
+    from eval.metrics import depth_metrics
+
+    kf = frames[start]
+    uniform = fj.Prior(fj.uniform_prior(config).probabilities, prior.normals, prior.boundaries)
+    states = {
+        "network": fj.init_keyframe(kf.image, kf.world_from_camera, prior, config, calibration=cal),
+        "photometric": fj.init_keyframe(kf.image, kf.world_from_camera, uniform, config, calibration=cal),
+        "fused": fj.init_keyframe(kf.image, kf.world_from_camera, prior, config, calibration=cal),
+    }
+    for f in frames[start + 1 : start + 1 + following]:
+        for name in ("photometric", "fused"):
+            states[name] = fj.add_frame(
+                states[name], f.image, f.world_from_camera, kf.intrinsics, config, calibration=cal
+            )
+    cfg = dataclasses.replace(config, lambda_normal=lambda_normal)
+    out = {}
+    for name, st in states.items():
+        init = "expected" if name == "photometric" else "argmax"
+        depth = fj.extract(st, kf.intrinsics, cfg, "normals", init, "newton").depth
+        out[name] = depth_metrics(np.asarray(depth), kf.depth)["l1_rel"]
+        out[name + "_argmax"] = depth_metrics(np.asarray(fj.argmax_depth(st.probabilities, cfg)), kf.depth)[
+            "l1_rel"
+        ]
+    return out
+
+
+STUDY_LAMBDAS = (1e1, 1e2, 1e3, 1e4)
+
+
+def regulariser_study(frames, start, following, prior, config, cal) -> dict[str, float]:
+    """Why TV beats the normal term: L1-rel of the calibrated fused volume extracted with TV, and with
+    the normal term on the network's normals and on ground-truth normals (from the GT depth, boundaries
+    from its discontinuities), for each lambda in STUDY_LAMBDAS."""
+    from eval.metrics import depth_metrics
+    from fusion_jax.data import boundaries_from_depth, normals_from_depth
+
+    kf = frames[start]
+    state = fj.init_keyframe(kf.image, kf.world_from_camera, prior, config, calibration=cal)
+    for f in frames[start + 1 : start + 1 + following]:
+        state = fj.add_frame(state, f.image, f.world_from_camera, kf.intrinsics, config, calibration=cal)
+    normals, ok = normals_from_depth(kf.depth, kf.intrinsics)
+    gt_normals = np.where(ok[..., None], normals, np.asarray(prior.normals))  # network's where GT has none
+    gt_prior = fj.Prior(prior.probabilities, gt_normals.astype(np.float32), boundaries_from_depth(kf.depth))
+    gt_state = eqx.tree_at(lambda s: s.prior, state, gt_prior)
+    out = {}
+
+    def score(st, cfg, reg):
+        depth = fj.extract(st, kf.intrinsics, cfg, reg, "argmax", "newton").depth
+        return depth_metrics(np.asarray(depth), kf.depth)["l1_rel"]
+
+    out["tv"] = score(state, config, "tv")
+    for lam in STUDY_LAMBDAS:
+        cfg = dataclasses.replace(config, lambda_normal=lam)
+        out[f"normals_network_{lam:g}"] = score(state, cfg, "normals")
+        out[f"normals_gt_{lam:g}"] = score(gt_state, cfg, "normals")
+    # How rough the network's normals are: the mean angle to the GT normals where both exist.
+    cos = np.sum(np.asarray(prior.normals) * normals, axis=-1)
+    out["normal_angle_deg"] = float(np.degrees(np.mean(np.arccos(np.clip(cos[ok], -1, 1)))))
+    return out
+
+
+def _collect(sources, network, config, args, log, t0):
+    """Sample every keyframe of every source: (fit Samples, held-out Samples, held-out (source, start))."""
+    rng = np.random.default_rng(0)
+    fit_parts, held_parts, held_index = [], [], []
+    for name, frames in sources:
+        starts = list(range(0, len(frames) - args.following, args.every))
+        n_held = max(1, int(round(args.holdout * len(starts))))
+        for j, start in enumerate(starts):
+            prior = network.predict(frames[start].image)
+            s = keyframe_samples(frames, start, args.following, prior.probabilities, config, args.pixels, rng)
+            if s is None:
+                continue
+            held = j >= len(starts) - n_held
+            (held_parts if held else fit_parts).append(s)
+            if held:
+                held_index.append((name, start))
+        log(f"{name}: {len(starts)} keyframes ({n_held} held out), {time.perf_counter() - t0:.0f} s")
+    return fit_parts, held_parts, held_index
+
+
+def _save_cache(path: Path, fit_parts, held_parts, held_index):
+    arrays = {}
+    for tag, parts in (("fit", fit_parts), ("held", held_parts)):
+        for i, s in enumerate(parts):
+            for f in dataclasses.fields(Samples):
+                if f.name != "pixels" and getattr(s, f.name) is not None:
+                    arrays[f"{tag}{i}_{f.name}"] = getattr(s, f.name)
+    meta = json.dumps({"fit": len(fit_parts), "held": len(held_parts), "held_index": held_index})
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, meta=np.array(meta), **arrays)
+    tmp.replace(path)
+
+
+def _load_cache(path: Path):
+    z = np.load(path)
+    meta = json.loads(str(z["meta"]))
+
+    def parts(tag, n):
+        names = [f.name for f in dataclasses.fields(Samples) if f.name != "pixels"]
+        return [Samples(**{k: z[f"{tag}{i}_{k}"] for k in names if f"{tag}{i}_{k}" in z}) for i in range(n)]
+
+    return parts("fit", meta["fit"]), parts("held", meta["held"]), [tuple(x) for x in meta["held_index"]]
+
+
+def fit_warp(args, network, ckpt, sources, config, log) -> int:
+    """``--warp-only``: keep the checkpoint's fitted calibration and fit its warp weight gamma on
+    consecutive keyframe pairs (the previous keyframe fused with its frames, warped into the next)."""
+    stored = dict(ckpt.metadata.get("fusion_calibration", {}))
+    base = fj.FusionCalibration.from_dict({k: v for k, v in stored.items() if k in FIELDS})
+    rng = np.random.default_rng(1)
+    fit_parts, held_parts = [], []
+    t0 = time.perf_counter()
+    for name, frames in sources:
+        starts = list(range(0, len(frames) - args.following, args.every))
+        n_held = max(1, int(round(args.holdout * len(starts))))
+        for j in range(1, len(starts)):
+            s = warp_samples(
+                frames, starts[j], starts[j - 1], args.following, network, config, base, args.pixels, rng
+            )
+            if s is not None:
+                (held_parts if j >= len(starts) - n_held else fit_parts).append(s)
+        log(f"{name}: {len(starts) - 1} keyframe pairs, {time.perf_counter() - t0:.0f} s")
+    fit = Samples.concatenate(fit_parts).subset(args.fit_pixels)
+    held = Samples.concatenate(held_parts)
+    fitted, history = fit_calibration(
+        fit, config, ("warp_weight",), init=base, steps=args.steps, loss_weights=(1.0, 0.0, 0.0), log=log
+    )
+    no_warp = Samples(held.prior, held.ssd, held.valid, held.gt_bin, held.gt)
+    result = {
+        "warp_weight": float(fitted.warp_weight),
+        "fit_loss": [history[0], history[-1]],
+        "heldout_nll_without_warping": nll_summary(base, no_warp, config),
+        "heldout_nll_warp_weight_1": nll_summary(base, held, config),
+        "heldout_nll_fitted": nll_summary(fitted, held, config),
+        "keyframe_pairs": {"fit": len(fit_parts), "heldout": len(held_parts)},
+        "wall_time_s": time.perf_counter() - t0,
+    }
+    log(json.dumps(result, indent=1))
+    if not args.dry_run:
+        stored.update(warp_weight=result["warp_weight"], warp_fit=result)
+        meta = dict(ckpt.metadata, fusion_calibration=stored)
+        out = save_checkpoint(args.out or args.checkpoint, jax.tree.map(np.asarray, ckpt.variables), meta)
+        result["checkpoint"] = str(out)
+    print(json.dumps(result, indent=1))
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m train.calibrate_fusion", description=__doc__.splitlines()[0])
+    p.add_argument("checkpoint")
+    p.add_argument("--out", default=None, help="write here instead of updating the checkpoint in place")
+    p.add_argument("--hololens", default="../shared/data/hololens/dvmvs_000")
+    p.add_argument("--sevenscenes", default="../shared/data/7scenes/redkitchen_even500")
+    p.add_argument("--every", type=int, default=10, help="a keyframe every N frames")
+    p.add_argument("--following", type=int, default=9, help="reference frames fused into each keyframe")
+    p.add_argument("--pixels", type=int, default=1500, help="sampled pixels per keyframe")
+    p.add_argument("--fit-pixels", type=int, default=30000, help="pixels the optimiser sees (a subset)")
+    p.add_argument("--holdout", type=float, default=0.3, help="held-out tail of each sequence's keyframes")
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--models", default=",".join(MODELS), help="candidate models, comma-separated")
+    p.add_argument("--no-l1", action="store_true", help="skip the full-resolution L1-rel check")
+    p.add_argument(
+        "--regulariser-study", action="store_true", help="TV vs the normal term (network / GT normals)"
+    )
+    p.add_argument("--report", default=None, help="also write the JSON report here")
+    p.add_argument("--cache", default=None, help="an .npz for the sampled SSD volumes (reused when present)")
+    p.add_argument(
+        "--warp-only", action="store_true", help="fit only the warp weight of the stored calibration"
+    )
+    p.add_argument("--dry-run", action="store_true", help="fit and report, but do not write the checkpoint")
+    args = p.parse_args(argv)
+
+    def log(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    try:
+        ckpt = load_checkpoint(args.checkpoint)
+        network = PriorNetwork(ckpt)
+        config = fj.FusionConfig()
+        network.check_config(config)
+        sources = load_sources(args, config)
+    except (CheckpointError, DataError, OSError) as e:
+        print(f"python -m train.calibrate_fusion: error: {e}", file=sys.stderr)
+        return 2
+    if args.warp_only:
+        return fit_warp(args, network, ckpt, sources, config, log)
+    lambda_normal = float(ckpt.metadata.get("lambda_normal", config.lambda_normal))
+    cache = Path(args.cache) if args.cache else None
+    if cache is not None and cache.is_file():  # resume: the SSD samples are the slow part
+        fit_parts, held_parts, held_index = _load_cache(cache)
+        log(f"samples from {cache}")
+    else:
+        fit_parts, held_parts, held_index = _collect(sources, network, config, args, log, t0)
+        if cache is not None:
+            _save_cache(cache, fit_parts, held_parts, held_index)
+    frames_of = dict(sources)
+    held_keyframes = [(n, frames_of[n], start) for n, start in held_index]
+    fit_all, held = Samples.concatenate(fit_parts), Samples.concatenate(held_parts)
+    fit = fit_all.subset(args.fit_pixels)
+    log(f"fit pixels {len(fit.gt)} (of {len(fit_all.gt)}), held-out pixels {len(held.gt)}")
+
+    paper = fj.FusionCalibration.paper(config)
+    report = {"paper": {"values": paper.to_dict(), "heldout_nll": nll_summary(paper, held, config)}}
+    log("paper: " + json.dumps(report["paper"]["heldout_nll"]))
+    for model in args.models.split(","):
+        log(f"fitting {model}")
+        cal, history = fit_calibration(fit, config, MODELS[model], steps=args.steps, log=log)
+        report[model] = {
+            "values": cal.to_dict(),
+            "fit_loss": [history[0], history[-1]],
+            "fit_nll": nll_summary(cal, fit, config),
+            "heldout_nll": nll_summary(cal, held, config),
+        }
+        log(f"{model}: held-out " + json.dumps(report[model]["heldout_nll"]))
+    candidates = [m for m in report if m != "paper"]
+    best = min(candidates, key=lambda m: report[m]["heldout_nll"]["fused"])
+    chosen = fj.FusionCalibration.from_dict(report[best]["values"])
+    log(f"chosen: {best} " + json.dumps(chosen.to_dict()))
+    if not args.no_l1:
+        rows = {"paper": [], best: []}
+        for _name, frames, start in held_keyframes:
+            prior = network.predict(frames[start].image)
+            rows["paper"].append(mapper_l1(frames, start, args.following, prior, config, None, lambda_normal))
+            rows[best].append(mapper_l1(frames, start, args.following, prior, config, chosen, lambda_normal))
+        for m, r in rows.items():
+            report[m]["heldout_l1_rel"] = {k: float(np.mean([x[k] for x in r])) for k in r[0]}
+            per_source = {}
+            for (name, *_), x in zip(held_keyframes, r, strict=True):
+                per_source.setdefault(name, []).append(x["fused"])
+            report[m]["heldout_fused_l1_rel_per_source"] = {
+                k: float(np.mean(v)) for k, v in per_source.items()
+            }
+            log(f"{m}: held-out L1-rel " + json.dumps(report[m]["heldout_l1_rel"]))
+    if args.regulariser_study:
+        rows = [
+            regulariser_study(
+                frames, start, args.following, network.predict(frames[start].image), config, chosen
+            )
+            for _name, frames, start in held_keyframes
+        ]
+        report["regulariser_study"] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+        log("regulariser study (held-out, calibrated fused): " + json.dumps(report["regulariser_study"]))
+    summary = {
+        "model": best,
+        "values": chosen.to_dict(),
+        "sources": [n for n, _ in sources],
+        "keyframes": {"fit": len(fit_parts), "heldout": len(held_parts)},
+        "every": args.every,
+        "following": args.following,
+        "pixels_per_keyframe": args.pixels,
+        "fit_pixels": len(fit.gt),
+        "steps": args.steps,
+        "candidates": report,
+        "wall_time_s": time.perf_counter() - t0,
+    }
+    if args.report:
+        Path(args.report).write_text(json.dumps(summary, indent=1) + "\n")
+    if not args.dry_run:
+        meta = dict(ckpt.metadata, fusion_calibration=dict(chosen.to_dict(), model=best, fit=summary))
+        out = save_checkpoint(args.out or args.checkpoint, jax.tree.map(np.asarray, ckpt.variables), meta)
+        summary["checkpoint"] = str(out)
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
