@@ -149,7 +149,6 @@ class _Keyframe:
         clock: _Stopwatch,
     ):
         self.index, self.frame, self.config, self.clock = index, frame, config, clock
-        k = frame.intrinsics
         prior = clock.run("network", prior_source, frame.image)
         # Photometric-only: the uniform distribution, with the network's normals for the regulariser.
         photometric_prior = fj.Prior(fj.uniform_prior(config).probabilities, prior.normals, prior.boundaries)
@@ -160,32 +159,26 @@ class _Keyframe:
         self.calibration = cal = prior_source.calibration
         self.states = {
             "network": fj.init_keyframe(image, pose, prior, config, calibration=cal),
-            "photometric": clock.run(
-                warp,
-                fj.init_keyframe,
-                image,
-                pose,
-                photometric_prior,
-                config,
-                previous=previous and previous.states["photometric"],
-                intrinsics=k,
-                calibration=cal,
-            ),
-            "fused": clock.run(
-                warp,
-                fj.init_keyframe,
-                image,
-                pose,
-                prior,
-                config,
-                previous=previous and previous.states["fused"],
-                intrinsics=k,
-                calibration=cal,
-            ),
+            "photometric": self._warped_start("photometric", photometric_prior, previous, warp),
+            "fused": self._warped_start("fused", prior, previous, warp),
             "fused_nowarp": fj.init_keyframe(image, pose, prior, config, calibration=cal),
         }
         if constant is not None:
             self.states["constant"] = fj.init_keyframe(image, pose, constant, config)
+
+    def _warped_start(self, name: str, prior, previous: _Keyframe | None, stage: str):
+        """The volume ``name`` of a new keyframe: ``prior`` fused with the previous keyframe's, warped."""
+        return self.clock.run(
+            stage,
+            fj.init_keyframe,
+            self.frame.image,
+            self.frame.world_from_camera,
+            prior,
+            self.config,
+            previous=previous and previous.states[name],
+            intrinsics=self.frame.intrinsics,
+            calibration=self.calibration,
+        )
 
     @property
     def frames_fused(self) -> int:
