@@ -154,6 +154,7 @@ def main(argv=None) -> int:
 
 
 def _safe_name(args) -> str:
+    """The results folder's name: the sequence's (as ``load_sequence`` names it), filesystem-safe."""
     if args.path is not None:
         name = Path(args.path).name
     else:
@@ -182,7 +183,7 @@ def _run(args, out_root: Path) -> int:
     result = evaluate_sequence(sequence.frames, prior_source, config, progress=not args.no_progress)
     result.lambda_normal = config.lambda_normal
     result.dropped = dict(sequence.dropped)
-    out = write_report(result, name, config, out_root / re.sub(r"[^A-Za-z0-9_.-]", "_", name))
+    out = write_report(result, name, config, out_root / _safe_name(args))
     print(markdown_tables(result, name))
     print(
         f"done: {len(result.keyframes)} keyframes from {result.frames} frames "

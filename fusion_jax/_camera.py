@@ -81,10 +81,9 @@ def as_pose(pose, name: str = "pose") -> jaxlie.SE3:
     unit quaternion; one ``ValueError`` naming ``name`` otherwise. Traced values pass unchecked.
     """
     if isinstance(pose, jaxlie.SE3):
-        wxyz_xyz = check_array(pose.wxyz_xyz, f"{name}.wxyz_xyz", shape=(7,))
+        wxyz_xyz = check_array(pose.wxyz_xyz, f"{name}.wxyz_xyz", shape=(7,), finite=True)
         if is_concrete(wxyz_xyz):
             check_unit_quaternion(np.asarray(wxyz_xyz)[:4], f"{name} (rotation)")
-            check_array(wxyz_xyz, f"{name}.wxyz_xyz", finite=True)
         return pose
     m = check_array(pose, name, shape=(4, 4))
     if is_concrete(m):

@@ -230,9 +230,11 @@ def extract_depth(
         d0 = d0_differentiable
         return Extraction(d0, cost(d0), jnp.asarray(0, jnp.int32), jnp.asarray(True))
 
+    # lambda c_reg as a stencil: the Newton model, and the implicit adjoints' preconditioner (lbfgs too).
+    hessian = normal_cost_hessian(normals, boundaries, rays, config) if regulariser == "normals" else None
+    coupling = RegulariserCoupling(jax.lax.stop_gradient(hessian), regulariser, config)
+
     if solver == "newton":
-        hessian = normal_cost_hessian(normals, boundaries, rays, config) if regulariser == "normals" else None
-        coupling = RegulariserCoupling(jax.lax.stop_gradient(hessian), regulariser, config)
         # The KDE term's curvature (1 - Var_w[z]) / sigma^2 is at most 1 / sigma^2; the floor keeps the
         # Newton model positive definite where it is concave (between separated modes).
         bounds = (KDE_CURVATURE_FLOOR / config.kde_sigma**2, 1.0 / config.kde_sigma**2)
@@ -291,10 +293,6 @@ def extract_depth(
         return Extraction(depth, cost(depth), jnp.asarray(config.gd_steps, jnp.int32), converged)
 
     scale = jax.lax.rsqrt(diag)
-    normal_hessian = (
-        normal_cost_hessian(normals, boundaries, rays, config) if regulariser == "normals" else None
-    )
-    coupling = RegulariserCoupling(jax.lax.stop_gradient(normal_hessian), regulariser, config)
     shapes = pyramid_shapes(h, w)
     weights = level_weights(len(shapes), jnp.mean((1.0 / config.kde_sigma**2) / diag))
 

@@ -87,7 +87,7 @@ def _check_intrinsics(intrinsics, name: str = "intrinsics") -> Intrinsics:
 
 
 @jit
-def _init_keyframe(image, pose, prior, config, previous, intrinsics, calibration=None):
+def _init_keyframe(image, pose, prior, config, previous, intrinsics, calibration):
     probabilities = prior.probabilities / jnp.sum(prior.probabilities, axis=-1, keepdims=True)
     if calibration is not None:  # the tempered, uniform-mixed prior (see _calibration.py)
         probabilities = calibrated_prior(probabilities, calibration, config)
@@ -124,36 +124,24 @@ def init_keyframe(
         if intrinsics is None:
             raise ValueError("intrinsics: needed to warp the previous keyframe's volume, got None")
         _check_intrinsics(intrinsics)
-    if _check_calibration(calibration) is not None:
-        return _init_keyframe(image, pose, prior, config, previous, intrinsics, calibration)
-    return _init_keyframe(image, pose, prior, config, previous, intrinsics)
+    calibration = _check_calibration(calibration)
+    return _init_keyframe(image, pose, prior, config, previous, intrinsics, calibration)
 
 
 _normalise = jit(normalise_image)  # its own jit: see normalised_cost_volume
 
 
 @jit
-def _add_frame(state, keyframe_normalised, reference_normalised, pose, intrinsics, config):
+def _add_frame(state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration):
     reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
     ssd, valid = normalised_cost_volume(
         keyframe_normalised, reference_normalised, intrinsics, reference_from_keyframe, config
     )
-    # Renormalisation per ray makes the likelihood's own normalisation redundant: fuse the logits.
-    probabilities = fuse_log_likelihood(state.probabilities, photometric_logits(ssd, valid, config), config)
-    return eqx.tree_at(
-        lambda s: (s.probabilities, s.frames_fused), state, (probabilities, state.frames_fused + 1)
-    )
-
-
-@jit
-def _add_frame_calibrated(
-    state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
-):
-    reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
-    ssd, valid = normalised_cost_volume(
-        keyframe_normalised, reference_normalised, intrinsics, reference_from_keyframe, config
-    )
-    log_l = calibrated_photometric_log_likelihood(ssd, valid, state.frames_fused, calibration, config)
+    if calibration is None:
+        # Renormalisation per ray makes the likelihood's own normalisation redundant: fuse the logits.
+        log_l = photometric_logits(ssd, valid, config)
+    else:
+        log_l = calibrated_photometric_log_likelihood(ssd, valid, state.frames_fused, calibration, config)
     probabilities = fuse_log_likelihood(state.probabilities, log_l, config)
     return eqx.tree_at(
         lambda s: (s.probabilities, s.frames_fused), state, (probabilities, state.frames_fused + 1)
@@ -178,11 +166,10 @@ def add_frame(
     _check_intrinsics(intrinsics)
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
-    if _check_calibration(calibration) is not None:
-        return _add_frame_calibrated(
-            state, _normalise(state.image), _normalise(image), pose, intrinsics, config, calibration
-        )
-    return _add_frame(state, _normalise(state.image), _normalise(image), pose, intrinsics, config)
+    calibration = _check_calibration(calibration)
+    return _add_frame(
+        state, _normalise(state.image), _normalise(image), pose, intrinsics, config, calibration
+    )
 
 
 @jit
