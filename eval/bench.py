@@ -103,7 +103,7 @@ def main(argv=None) -> int:
 
         if DEFAULT_CHECKPOINT.exists():
             network = PriorNetwork.from_checkpoint()
-            prior = network.predict(kf.image)
+            prior = network.predict(kf.image, kf.intrinsics)
             prior_name = f"shipped network ({network.metadata.get('backbone')})"
     state = fj.init_keyframe(kf.image, kf.world_from_camera, prior, config)
     r = {

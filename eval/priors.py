@@ -11,7 +11,7 @@ from fusion_jax.data import DataError
 
 
 class PriorSource:
-    """``source(image) -> Prior``; ``name`` says which in the tables and metrics.json."""
+    """``source(image, intrinsics) -> Prior``; ``name`` says which in the tables and metrics.json."""
 
     name: str = "uniform"
     # The normal-term weight that suits this source's normals (None: keep the config's, the paper's 1e7).
@@ -23,7 +23,7 @@ class PriorSource:
     def __init__(self, config: fj.FusionConfig):
         self.config = config
 
-    def __call__(self, image) -> fj.Prior:
+    def __call__(self, image, intrinsics: fj.Intrinsics) -> fj.Prior:
         return fj.uniform_prior(self.config)
 
     def constant(self, prior: fj.Prior) -> fj.Prior | None:
@@ -58,8 +58,8 @@ class NetworkPriorSource(PriorSource):
                 raise DataError(f"{self.name}: bad fusion_calibration in the checkpoint ({e})") from None
             self.calibration_name = f"fitted ({fitted.get('model', '?')})"
 
-    def __call__(self, image) -> fj.Prior:
-        return self.network.predict(image)
+    def __call__(self, image, intrinsics: fj.Intrinsics) -> fj.Prior:
+        return self.network.predict(image, intrinsics)
 
     def constant(self, prior: fj.Prior) -> fj.Prior:
         p = fj.constant_prior(self.histogram, self.config).probabilities

@@ -149,7 +149,7 @@ class _Keyframe:
         clock: _Stopwatch,
     ):
         self.index, self.frame, self.config, self.clock = index, frame, config, clock
-        prior = clock.run("network", prior_source, frame.image)
+        prior = clock.run("network", prior_source, frame.image, frame.intrinsics)
         # Photometric-only: the uniform distribution, with the network's normals for the regulariser.
         photometric_prior = fj.Prior(fj.uniform_prior(config).probabilities, prior.normals, prior.boundaries)
         constant = prior_source.constant(prior)

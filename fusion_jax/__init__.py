@@ -4,7 +4,7 @@ The numerical core is pure JAX (arrays in, arrays out); I/O lives in ``fusion_ja
 in ``fusion_jax.network``, the evaluation and training CLIs in ``eval`` and ``train``.
 """
 
-from ._bins import bin_depths, bin_edges, depth_to_bin
+from ._bins import bin_depths, bin_edges, depth_to_bin, scale_depth_distribution
 from ._calibration import (
     FusionCalibration,
     calibrated_photometric_log_likelihood,
@@ -75,6 +75,7 @@ __all__ = [
     "bilinear_sample",
     "bin_depths",
     "bin_edges",
+    "scale_depth_distribution",
     "box_sum_3x3",
     "calibrated_photometric_log_likelihood",
     "calibrated_prior",

@@ -30,3 +30,23 @@ def depth_to_bin(depth: Float[ArrayLike, "*shape"], config: FusionConfig) -> Int
     safe = jnp.where(depth > 0, depth, config.min_depth)
     u = (jnp.log(safe) - jnp.log(config.min_depth)) / (jnp.log(config.max_depth) - jnp.log(config.min_depth))
     return jnp.clip(jnp.floor(u * config.num_bins), 0, config.num_bins - 1).astype(jnp.int32)
+
+
+def scale_depth_distribution(
+    probabilities: Float[ArrayLike, "*shape K"], factor: Float[ArrayLike, ""], config: FusionConfig
+) -> Float[Array, "*shape K"]:
+    """The distribution of ``factor`` x d when d has the per-bin distribution ``probabilities``.
+
+    In log-depth a scale is a shift by s = log(factor) / Δ bins (Δ the log-width of a bin). Bin i's mass
+    moves to position t_i = clip(i + s, 0, K - 1) and is split linearly between the two bins around it,
+    M_ij = max(0, 1 - |j - t_i|), so every ray still sums to 1 (mass shifted past an end piles up in the
+    end bin, as ``depth_to_bin`` clips). Used to map a network's prediction for its canonical focal
+    length to the camera's: d = d_c f_x / f_c. Differentiable in ``factor`` and the probabilities.
+    """
+    k = config.num_bins
+    delta = (jnp.log(config.max_depth) - jnp.log(config.min_depth)) / k
+    s = jnp.log(jnp.asarray(factor, jnp.float32)) / delta
+    idx = jnp.arange(k, dtype=jnp.float32)
+    t = jnp.clip(idx + s, 0.0, k - 1.0)
+    m = jnp.maximum(0.0, 1.0 - jnp.abs(idx[None, :] - t[:, None]))
+    return jnp.asarray(probabilities) @ m

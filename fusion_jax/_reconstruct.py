@@ -36,7 +36,8 @@ from ._mapper import add_frame, extract, init_keyframe, inlier_fraction, needs_n
 from ._prior import Prior
 from ._uncertainty import depth_std
 
-PriorFn = Callable[[Float[np.ndarray, "H W 3"]], Prior]
+# (image, its intrinsics) -> Prior; a network with a canonical focal length needs the intrinsics.
+PriorFn = Callable[[Float[np.ndarray, "H W 3"], Intrinsics], Prior]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,8 +100,8 @@ def reconstruct(
     """Keyframe depth and std maps of N posed images (see the module docstring).
 
     images: (N, H, W, 3) float RGB in [0, 1] (or a list of (H, W, 3)) at ``config``'s resolution;
-    poses: (N, 4, 4) camera-to-world; intrinsics: of those images; prior: image -> ``Prior`` (None:
-    the shipped network, see ``shipped_network_prior``); config: None is FusionConfig() (with the
+    poses: (N, 4, 4) camera-to-world; intrinsics: of those images; prior: (image, intrinsics) -> ``Prior``
+    (None: the shipped network, see ``shipped_network_prior``); config: None is FusionConfig() (with the
     network's calibrated λ when ``prior`` is None). ``regulariser`` / ``init`` / ``solver`` go to
     ``extract``. Needs at least 2 images.
     """
@@ -133,14 +134,19 @@ def reconstruct(
             bar.update(1)
             image = jnp.asarray(images[i], jnp.float32)
             if state is None:
-                state, index = init_keyframe(image, poses[i], prior(image), config), i
+                state, index = init_keyframe(image, poses[i], prior(image, intrinsics), config), i
                 continue
             if int(state.frames_fused) >= 1:
                 fraction = inlier_fraction(state, image, poses[i], intrinsics, config)
                 if needs_new_keyframe(fraction, config):
                     finish()
                     state = init_keyframe(
-                        image, poses[i], prior(image), config, previous=state, intrinsics=intrinsics
+                        image,
+                        poses[i],
+                        prior(image, intrinsics),
+                        config,
+                        previous=state,
+                        intrinsics=intrinsics,
                     )
                     index = i
                     continue

@@ -230,7 +230,7 @@ def run_reconstruct(args) -> int:
     else:
         uniform = uniform_prior(config)
 
-        def prior(image):
+        def prior(image, intrinsics):
             return uniform
 
         # Uniform normals carry no information: TV from the expected depth (as photometric-only).

@@ -161,3 +161,29 @@ def test_photometric_update_keeps_volume_valid(sharpness):
         state = fj.add_frame(state, ref, pose, k, cfg)
         assert_valid_volume(state.probabilities)
     assert int(state.frames_fused) == 3
+
+
+@pytest.mark.parametrize("shape", [(), (3,), (2, 5)])
+def test_scale_depth_distribution_invariants(shape):
+    """Scaling depth by f moves every bin by log f / Δ bins: identity at f = 1, an exact one-bin shift at
+    f = e^Δ, inverse scales undo each other in the interior, rays stay normalised, never NaN."""
+    cfg = fj.FusionConfig(num_bins=16)
+    delta = (np.log(cfg.max_depth) - np.log(cfg.min_depth)) / cfg.num_bins
+    rng = np.random.default_rng(0)
+    p = jnp.asarray(rng.dirichlet(np.ones(16), size=shape).astype(np.float32))
+    np.testing.assert_allclose(fj.scale_depth_distribution(p, 1.0, cfg), p, atol=1e-6)
+    one = np.zeros(16, np.float32)
+    one[5] = 1.0
+    up = np.asarray(fj.scale_depth_distribution(one, np.exp(delta), cfg))
+    np.testing.assert_allclose(up, np.roll(one, 1), atol=1e-5)
+    half = np.asarray(fj.scale_depth_distribution(one, np.exp(0.5 * delta), cfg))
+    np.testing.assert_allclose(half[5:7], [0.5, 0.5], atol=1e-5)
+    q = fj.scale_depth_distribution(p, 1.3, cfg)
+    np.testing.assert_allclose(np.asarray(q).sum(-1), 1.0, atol=1e-5)
+    assert q.shape == p.shape and np.all(np.isfinite(q)) and np.all(np.asarray(q) >= 0)
+    far = fj.scale_depth_distribution(one, 1e3, cfg)  # past the far end: piles up in the last bin
+    assert float(far[-1]) == pytest.approx(1.0)
+    back = np.asarray(fj.scale_depth_distribution(fj.scale_depth_distribution(one, 1.2, cfg), 1 / 1.2, cfg))
+    assert back[5] > 0.5 and abs(back.sum() - 1) < 1e-5
+    g = jax.grad(lambda f: fj.scale_depth_distribution(one, f, cfg)[6])(1.05)
+    assert np.isfinite(g) and g > 0

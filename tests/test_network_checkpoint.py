@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fusion_jax import FusionConfig, Prior
+from fusion_jax import FusionConfig, Intrinsics, Prior, scale_depth_distribution
 from fusion_jax.network import (
     DEFAULT_CHECKPOINT,
     CheckpointError,
@@ -110,6 +110,27 @@ def test_prior_network_predict(tiny, tmp_path):
         net.predict(image[..., 0])
     with pytest.raises(CheckpointError, match="num_bins=16"):
         net.check_config(FusionConfig())
+
+
+def test_canonical_focal_network_needs_intrinsics_and_rescales(tiny, tmp_path):
+    """A network trained for a canonical focal f_c: its distribution over d_c = d f_c / f_x is mapped to
+    metres by the image's focal length, so a camera of twice f_c sees everything twice as far."""
+    _, v, meta = tiny
+    plain = PriorNetwork.from_checkpoint(save_checkpoint(tmp_path / "p.msgpack", v, meta))
+    net = PriorNetwork.from_checkpoint(
+        save_checkpoint(tmp_path / "c.msgpack", v, meta | {"canonical_focal": 50.0})
+    )
+    assert plain.canonical_focal is None and net.canonical_focal == 50.0
+    image = np.random.default_rng(1).random((48, 64, 3)).astype(np.float32)
+    with pytest.raises(ValueError, match="intrinsics: .*focal length of 50 px"):
+        net.predict(image)
+    raw = np.asarray(plain.predict(image).probabilities)
+    same = np.asarray(net.predict(image, Intrinsics(50.0, 50.0, 32.0, 24.0)).probabilities)
+    np.testing.assert_allclose(same, raw, atol=1e-6)  # f_x = f_c: unchanged
+    # A half-size image with its half-size intrinsics is the same camera: fx is read at the net's width.
+    half = np.asarray(net.predict(image, Intrinsics(100.0, 100.0, 32.0, 24.0)).probabilities)
+    np.testing.assert_allclose(half, np.asarray(scale_depth_distribution(raw, 2.0, net.config)), atol=1e-6)
+    assert np.abs(half - raw).max() > 1e-3
 
 
 def test_shipped_checkpoint_loads():

@@ -16,7 +16,7 @@ from fusion_jax.network import (
 from fusion_jax.network._efficientnet import EfficientNetLite0Encoder
 from fusion_jax.network._layers import imagenet_normalise
 from fusion_jax.network._resnet import ResNetEncoder
-from train._data import augment
+from train._data import Augmentation, augment
 
 
 def _zeros_like_abstract(tree):
@@ -213,7 +213,7 @@ def test_normal_convention_on_a_known_plane_and_flip_augmentation():
     # Flipping the image is the mirrored scene: its normals are the flipped map with x negated.
     rng = np.random.default_rng(0)
     img = rng.random((h, w, 3)).astype(np.float32)
-    _, d_f, n_f, _ = augment(img, depth, normals, np.zeros((h, w), np.float32), rng, flip=True, jitter=False)
+    _, d_f, n_f, _ = augment(img, depth, normals, np.zeros((h, w), np.float32), rng, Augmentation(flip=True))
     n_mirror, ok_m = normals_from_depth(np.ascontiguousarray(d_f), Intrinsics(*k))
     np.testing.assert_allclose(n_f[ok_m], n_mirror[ok_m], atol=1e-4)
     assert abs(n_f[ok_m][:, 0].mean() + n_true[0]) < 1e-4

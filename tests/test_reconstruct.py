@@ -92,7 +92,7 @@ def test_library_reconstruct_and_point_cloud_on_a_plane():
     arrays = np.stack([fit.color(i.astype(np.float32) / 255) for i in images])
     uniform = fj.uniform_prior(SMALL)
     result = fj.reconstruct(
-        list(arrays), poses, k, lambda image: uniform, SMALL, regulariser="tv", init="expected"
+        list(arrays), poses, k, lambda image, intrinsics: uniform, SMALL, regulariser="tv", init="expected"
     )
     assert result.frames == N and result.keyframes and result.keyframes[0].index == 0
     kf = result.keyframes[0]

@@ -5,7 +5,17 @@ import pytest
 
 from fusion_jax import FusionConfig
 from fusion_jax.data import DEFAULT_EVAL_SEED, DataError
-from train._data import BatchSampler, Prefetcher, SourceSpec, load_source, mean_bin_histogram, synthetic_seeds
+from train._data import (
+    Augmentation,
+    BatchSampler,
+    Prefetcher,
+    SourceSpec,
+    augment,
+    load_source,
+    mean_bin_histogram,
+    synthetic_seeds,
+    validation_batches,
+)
 
 CFG = FusionConfig(num_bins=16, width=32, height=24)
 
@@ -81,3 +91,42 @@ def test_unusable_sources(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(DataError, match="empty"):
         load_source(SourceSpec("7scenes", str(tmp_path / "empty")), CFG)
+
+
+def test_zoom_crop_is_a_longer_focal_and_canonical_depth(synth):
+    """A zoom s crops 1/s of the frame and resizes it back (a camera of focal s f); with a canonical
+    focal every depth target becomes d f_c / (s f), in training and validation alike."""
+    h, w = 24, 32
+    ramp = np.broadcast_to(np.arange(w, dtype=np.float32), (h, w))
+    img = np.repeat(ramp[..., None] / w, 3, axis=-1)
+    rng = np.random.default_rng(0)
+    out, d, n, b = augment(
+        img, ramp + 1.0, np.zeros((h, w, 3), np.float32), ramp * 0, rng, Augmentation(zoom=2.0)
+    )
+    assert out.shape == img.shape and d.shape == (h, w)
+    # Twice the focal length: the ramp's slope halves, and depth values are only resampled (nearest).
+    assert np.median(np.diff(out[h // 2, :, 0])) == pytest.approx(0.5 / w, rel=0.05)
+    assert set(np.unique(d)) <= set(np.unique(ramp + 1.0))
+    fx = float(synth.train.focals[0])
+    assert synth.train.focals.shape == (8,) and fx == pytest.approx(525.0 * 32 / 640, rel=1e-3)
+    plain = BatchSampler([synth], batch_size=3, seed=7, augment=False).batch(5)
+    canon = BatchSampler([synth], batch_size=3, seed=7, augment=False, canonical_focal=2 * fx).batch(5)
+    np.testing.assert_allclose(canon["depth"], 2 * plain["depth"], rtol=1e-6)
+    (val, nv), *_ = list(validation_batches([synth], 2, canonical_focal=fx / 2))
+    (val0, _), *_ = list(validation_batches([synth], 2))
+    np.testing.assert_allclose(val["depth"], val0["depth"] / 2, rtol=1e-6)
+    assert nv == 2
+    draws = [Augmentation.draw(np.random.default_rng(i)) for i in range(200)]
+    assert 0.3 < np.mean([a.zoom > 1 for a in draws]) < 0.7 and max(a.zoom for a in draws) <= 1.35
+    assert 0.1 < np.mean([a.blur_sigma > 0 for a in draws]) < 0.4
+
+
+def test_dvmvs_source_holds_out_its_tail(shared_data):
+    """The HoloLens folder (DeepVideoMVS layout) as a training source, with its own focal length."""
+    src = load_source(
+        SourceSpec.parse(f"dvmvs:{shared_data / 'hololens' / 'dvmvs_000'}:1.0"), CFG, max_frames=10
+    )
+    assert (len(src.train), len(src.val)) == (9, 1)
+    assert src.train.names[0].startswith("dvmvs_000/")
+    assert np.all(src.train.focals > 0) and np.ptp(src.train.focals) == 0
+    assert (src.train.depths > 0).mean() > 0.5

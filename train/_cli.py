@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -58,7 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=_spec,
         action="append",
         required=True,
-        help="KIND:ARG[:WEIGHT]: 7scenes:FOLDER, scannet:FOLDER or synthetic:NUM_SEQUENCES (repeatable)",
+        help="KIND:ARG[:WEIGHT]: 7scenes:FOLDER, dvmvs:FOLDER (DeepVideoMVS layout, e.g. HoloLens), "
+        "scannet:FOLDER or synthetic:NUM_SEQUENCES (repeatable)",
     )
     ap.add_argument(
         "--workdir", type=Path, default=Path("runs/prior"), help="orbax checkpoints + metrics.jsonl"
@@ -94,6 +96,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--weight-decay", type=float, default=1e-4)
     ap.add_argument("--normal-weight", type=float, default=5.0)
     ap.add_argument("--boundary-weight", type=float, default=2.0)
+    ap.add_argument(
+        "--canonical-focal",
+        type=float,
+        default=None,
+        help="depth targets for a camera of this focal length in pixels at --width (default 0.9 x width; "
+        "0 = metric depth as it is, the older networks' convention)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--ckpt-every", type=int, default=100)
     ap.add_argument("--val-every", type=int, default=0, help="steps between validations (0 = once per epoch)")
@@ -139,6 +148,11 @@ def _main(argv: list[str] | None) -> int:
             ap.error(f"--{name.replace('_', '-')} must be >= 1")
     if not 0.0 <= args.val_fraction < 1.0:
         ap.error("--val-fraction must be in [0, 1)")
+    if args.canonical_focal is None:
+        args.canonical_focal = 0.9 * args.width
+    if not (math.isfinite(args.canonical_focal) and args.canonical_focal >= 0):
+        ap.error(f"--canonical-focal must be finite and >= 0, got {args.canonical_focal}")
+    canonical_focal = args.canonical_focal or None
     try:
         config = FusionConfig(
             num_bins=args.num_bins,
@@ -211,6 +225,7 @@ def _main(argv: list[str] | None) -> int:
             val_every=args.val_every,
             log_every=args.log_every,
             stop_at=args.stop_at,
+            canonical_focal=canonical_focal,
         )
         model = make_model(args.backbone, config.num_bins, args.bottleneck_features, args.decoder_features)
         if args.init_from is None:
@@ -225,6 +240,7 @@ def _main(argv: list[str] | None) -> int:
             "max_depth": config.max_depth,
             "width": config.width,
             "height": config.height,
+            "canonical_focal": canonical_focal,
             "pretrained": Path(pretrained).name if pretrained else None,
             "init_from": str(args.init_from) if args.init_from else None,
             "training_data": [

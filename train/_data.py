@@ -1,8 +1,16 @@
-"""Training data: sources (7-Scenes, ScanNet, synthetic), targets, augmentation and a prefetching loader.
+"""Training data: sources (7-Scenes, DeepVideoMVS folders such as the HoloLens one, ScanNet, synthetic),
+targets, augmentation and a prefetching loader.
 
 Every batch is a pure function of (seed, step): the step's RNG picks the source of each example by its
-weight, a frame uniformly within it, a horizontal flip and a colour jitter. So ``--resume`` continues
-with exactly the batches an uninterrupted run would have seen.
+weight, a frame uniformly within it, and its augmentation (zoom crop, flip, colour jitter, blur). So
+``--resume`` continues with exactly the batches an uninterrupted run would have seen.
+
+**Canonical focal length.** The sources come from cameras of different focal lengths (at 256 px width:
+TUM 207 px, 7-Scenes 234, HoloLens 264), and a single image only fixes depth up to that focal length:
+an object of size S at depth Z spans f S / Z pixels. So with ``canonical_focal`` f_c set, every depth
+target is expressed for a camera of focal length f_c: d_c = d f_c / f_x, where f_x includes the zoom of
+the crop augmentation (a crop zoomed by s is the view of a camera with focal s f_x). At inference
+``PriorNetwork.predict(image, intrinsics)`` maps the distribution back with d = d_c f_x / f_c.
 """
 
 from __future__ import annotations
@@ -12,6 +20,7 @@ import dataclasses
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from fusion_jax import FusionConfig, depth_to_bin
@@ -20,6 +29,7 @@ from fusion_jax.data import (
     DataError,
     Sequence,
     boundaries_from_depth,
+    load_dvmvs,
     load_scannet,
     load_sevenscenes,
     load_tum,
@@ -27,13 +37,14 @@ from fusion_jax.data import (
     write_synthetic_sequence,
 )
 
-KINDS = ("7scenes", "scannet", "synthetic")
+KINDS = ("7scenes", "dvmvs", "scannet", "synthetic")
 DEFAULT_SYNTHETIC_DIR = Path.home() / ".cache" / "fusion_jax" / "synthetic"
 
 
 @dataclasses.dataclass(frozen=True)
 class SourceSpec:
-    """One ``--data KIND:ARG[:WEIGHT]`` entry. ARG is a folder (7scenes, scannet) or a count (synthetic)."""
+    """One ``--data KIND:ARG[:WEIGHT]`` entry. ARG is a folder (7scenes, dvmvs, scannet) or a count
+    (synthetic)."""
 
     kind: str
     arg: str
@@ -67,6 +78,7 @@ class FrameSet:
     depths: np.ndarray  # (N, H, W) float32, 0 = missing
     normals: np.ndarray  # (N, H, W, 3) float16, 0 = missing
     boundaries: np.ndarray  # (N, H, W) float16 in [0, 1]
+    focals: np.ndarray  # (N,) float32 fx in pixels at this resolution
     names: list[str]
 
     def __len__(self) -> int:
@@ -74,7 +86,7 @@ class FrameSet:
 
     @staticmethod
     def from_sequences(seqs: list[Sequence], config: FusionConfig) -> FrameSet:
-        imgs, deps, nors, bnds, names = [], [], [], [], []
+        imgs, deps, nors, bnds, focals, names = [], [], [], [], [], []
         for seq in seqs:
             for f in seq.frames:
                 if f.image.shape[:2] != config.shape:
@@ -92,10 +104,18 @@ class FrameSet:
                 deps.append(depth)
                 nors.append(n.astype(np.float16))
                 bnds.append(np.asarray(b, np.float16))
+                focals.append(float(f.intrinsics.fx))
                 names.append(f"{seq.name}/{f.name}")
         if not names:
-            return FrameSet(*(np.zeros((0,)) for _ in range(4)), names=[])
-        return FrameSet(np.stack(imgs), np.stack(deps), np.stack(nors), np.stack(bnds), names)
+            return FrameSet(*(np.zeros((0,)) for _ in range(5)), names=[])
+        return FrameSet(
+            np.stack(imgs),
+            np.stack(deps),
+            np.stack(nors),
+            np.stack(bnds),
+            np.asarray(focals, np.float32),
+            names,
+        )
 
 
 @dataclasses.dataclass
@@ -149,7 +169,7 @@ def load_source(
         path = Path(spec.arg)
         if "tum" in path.parts or path.name.startswith("rgbd_dataset_"):
             raise DataError(f"{path}: TUM sequences are for evaluation only, never for training")
-        reader = load_sevenscenes if spec.kind == "7scenes" else load_scannet
+        reader = {"7scenes": load_sevenscenes, "dvmvs": load_dvmvs, "scannet": load_scannet}[spec.kind]
         seqs.append(reader(path, config=config, max_frames=max_frames))
     splits = [_split(s, val_fraction) for s in seqs]
     train = FrameSet.from_sequences([a for a, _ in splits], config)
@@ -184,20 +204,72 @@ def _jitter(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(img * b * gain, 0.0, 1.0)
 
 
-def augment(image, depth, normals, boundaries, rng: np.random.Generator, *, flip: bool, jitter: bool):
-    """Horizontal flip (normals' x negated: the mirrored camera sees the mirrored surface) + colour jitter."""
-    if flip:
+def _zoom(image, depth, normals, boundaries, scale: float, rng: np.random.Generator):
+    """Crop a random window of 1/scale the size and resize it back: the view of a camera with focal
+    length scale x f (same centre of projection). Depth values are unchanged (the caller rescales them
+    for the canonical focal); normals stay as they are (the rays tilt by at most a few degrees)."""
+    h, w = depth.shape
+    ch, cw = int(round(h / scale)), int(round(w / scale))
+    y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+    win = (slice(y0, y0 + ch), slice(x0, x0 + cw))
+
+    def resize(a, interp):
+        return cv2.resize(np.ascontiguousarray(a[win]), (w, h), interpolation=interp)
+
+    # Nearest for the targets: interpolating depth across an occlusion would invent surfaces.
+    return (
+        resize(image, cv2.INTER_LINEAR),
+        resize(depth, cv2.INTER_NEAREST),
+        resize(normals, cv2.INTER_NEAREST),
+        resize(boundaries, cv2.INTER_NEAREST),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Augmentation:
+    """What one training example gets: drawn by ``draw`` from the step's RNG."""
+
+    flip: bool = False
+    jitter: bool = False
+    zoom: float = 1.0  # >= 1: crop and resize (a longer focal length)
+    blur_sigma: float = 0.0  # Gaussian blur of the image (defocus, motion), pixels
+
+    @staticmethod
+    def draw(rng: np.random.Generator) -> Augmentation:
+        flip = bool(rng.random() < 0.5)
+        zoom = float(rng.uniform(1.0, 1.35)) if rng.random() < 0.5 else 1.0
+        blur = float(rng.uniform(0.4, 1.4)) if rng.random() < 0.25 else 0.0
+        return Augmentation(flip=flip, jitter=True, zoom=zoom, blur_sigma=blur)
+
+
+def augment(image, depth, normals, boundaries, rng: np.random.Generator, aug: Augmentation):
+    """Apply ``aug``: zoom crop, horizontal flip (normals' x negated: the mirrored camera sees the mirrored
+    surface), colour jitter, blur. Returns the four arrays; the caller accounts for ``aug.zoom`` in the
+    focal length."""
+    if aug.zoom > 1.0:
+        image, depth, normals, boundaries = _zoom(image, depth, normals, boundaries, aug.zoom, rng)
+    if aug.flip:
         image, depth, boundaries = image[:, ::-1], depth[:, ::-1], boundaries[:, ::-1]
         normals = normals[:, ::-1] * np.array([-1.0, 1.0, 1.0], normals.dtype)
-    if jitter:
+    if aug.jitter:
         image = _jitter(image, rng)
+    if aug.blur_sigma > 0.0:
+        image = cv2.GaussianBlur(np.ascontiguousarray(image), (0, 0), aug.blur_sigma)
     return image, depth, normals, boundaries
+
+
+def canonical_depth(depth: np.ndarray, focal: float, canonical_focal: float | None) -> np.ndarray:
+    """Depth as a camera of focal length ``canonical_focal`` would see the same image: d f_c / f (0 stays 0).
+    None: unchanged (a network trained without a canonical focal)."""
+    if canonical_focal is None:
+        return depth
+    return (depth * np.float32(canonical_focal / focal)).astype(np.float32)
 
 
 def _example(fs: FrameSet, i: int):
     return (
         fs.images[i].astype(np.float32) / 255.0,
-        fs.depths[i],
+        fs.depths[i].copy(),
         fs.normals[i].astype(np.float32),
         fs.boundaries[i].astype(np.float32),
     )
@@ -216,11 +288,20 @@ def _stack(examples) -> dict[str, np.ndarray]:
 class BatchSampler:
     """Deterministic training batches: ``batch(step)`` depends only on (seed, step)."""
 
-    def __init__(self, sources: list[Source], batch_size: int, seed: int, *, augment: bool = True):
+    def __init__(
+        self,
+        sources: list[Source],
+        batch_size: int,
+        seed: int,
+        *,
+        augment: bool = True,
+        canonical_focal: float | None = None,
+    ):
         self.sources = sources
         self.batch_size = batch_size
         self.seed = seed
         self.augment = augment
+        self.canonical_focal = canonical_focal
         w = np.array([s.spec.weight for s in sources], np.float64)
         self.p = w / w.sum()
 
@@ -234,19 +315,27 @@ class BatchSampler:
         for _ in range(self.batch_size):
             src = self.sources[int(rng.choice(len(self.sources), p=self.p))]
             i = int(rng.integers(len(src.train)))
-            flip = bool(rng.random() < 0.5) and self.augment
-            examples.append(augment(*_example(src.train, i), rng, flip=flip, jitter=self.augment))
+            aug = Augmentation.draw(rng) if self.augment else Augmentation()
+            image, depth, normals, boundaries = augment(*_example(src.train, i), rng, aug)
+            depth = canonical_depth(depth, float(src.train.focals[i]) * aug.zoom, self.canonical_focal)
+            examples.append((image, depth, normals, boundaries))
         return _stack(examples)
 
 
-def validation_batches(sources: list[Source], batch_size: int):
-    """Held-out frames in fixed order, in batches padded to batch_size; yields (batch, n_real)."""
+def validation_batches(sources: list[Source], batch_size: int, canonical_focal: float | None = None):
+    """Held-out frames in fixed order, in batches padded to batch_size; yields (batch, n_real). Depth is
+    canonical (see the module docstring) when ``canonical_focal`` is set, as in training."""
+
+    def example(s, i):
+        image, depth, normals, boundaries = _example(s.val, i)
+        return image, canonical_depth(depth, float(s.val.focals[i]), canonical_focal), normals, boundaries
+
     items = [(s, i) for s in sources for i in range(len(s.val))]
     for k in range(0, len(items), batch_size):
         chunk = items[k : k + batch_size]
         n = len(chunk)
         chunk = chunk + [chunk[-1]] * (batch_size - n)
-        yield _stack([_example(s.val, i) for s, i in chunk]), n
+        yield _stack([example(s, i) for s, i in chunk]), n
 
 
 class Prefetcher:

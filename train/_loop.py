@@ -47,6 +47,8 @@ class TrainConfig:
     val_every: int = 0  # 0 = once per epoch
     log_every: int = 10
     stop_at: int | None = None  # stop (as if killed) after this step, keeping checkpoints
+    # Depth targets for a camera of this focal length in pixels (train/_data.py); None = metric as is.
+    canonical_focal: float | None = None
 
 
 def make_model(backbone: str, num_bins: int, bottleneck: int, decoder: tuple[int, int, int]) -> DepthPriorNet:
@@ -215,7 +217,7 @@ class Trainer:
         """Mean over held-out frames of per-image ordinal loss, L1-rel (expected/argmax), normal angle."""
         sums: dict[str, float] = {}
         n_total = 0
-        for batch, n in validation_batches(sources, self.tc.batch_size):
+        for batch, n in validation_batches(sources, self.tc.batch_size, self.tc.canonical_focal):
             m = self.eval_step(self.state["params"], self.state["batch_stats"], self.put_batch(batch))
             for k, v in m.items():
                 sums[k] = sums.get(k, 0.0) + float(np.asarray(v)[:n].sum())
@@ -280,7 +282,7 @@ def run(
     if mngr.latest_step() is not None and not resume:
         raise TrainError(f"{workdir} already holds checkpoints; pass --resume or use another --workdir")
     start = (restore_latest(trainer, mngr) or 0) if resume else 0
-    sampler = BatchSampler(sources, tc.batch_size, tc.seed)
+    sampler = BatchSampler(sources, tc.batch_size, tc.seed, canonical_focal=tc.canonical_focal)
     steps_per_epoch = max(1, -(-sampler.num_train_frames // tc.batch_size))
     val_every = tc.val_every or steps_per_epoch
     stop_at = tc.stop_at if stop_at is None else stop_at

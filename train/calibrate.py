@@ -61,7 +61,9 @@ def tune_lambda(network: PriorNetwork, frames, config: fj.FusionConfig) -> dict[
     scores: dict[float, list[float]] = {lam: [] for lam in LAMBDA_GRID}
     for start in range(0, len(frames) - 5, 6):
         kf = frames[start]
-        state = fj.init_keyframe(kf.image, kf.world_from_camera, network.predict(kf.image), config)
+        state = fj.init_keyframe(
+            kf.image, kf.world_from_camera, network.predict(kf.image, kf.intrinsics), config
+        )
         for f in frames[start + 1 : start + 6]:
             state = fj.add_frame(state, f.image, f.world_from_camera, kf.intrinsics, config)
         for lam in LAMBDA_GRID:

@@ -124,14 +124,14 @@ def warp_samples(frames, start, previous, following, network, config, cal, pixel
     ``previous`` after it fused its ``following`` frames with ``cal`` (as the mapper's keyframe chain)."""
     old = frames[previous]
     state = fj.init_keyframe(
-        old.image, old.world_from_camera, network.predict(old.image), config, calibration=cal
+        old.image, old.world_from_camera, network.predict(old.image, old.intrinsics), config, calibration=cal
     )
     for f in frames[previous + 1 : previous + 1 + following]:
         state = fj.add_frame(state, f.image, f.world_from_camera, old.intrinsics, config, calibration=cal)
     kf = frames[start]
     warped = _warp(state.probabilities, old.world_from_camera, kf.world_from_camera, kf.intrinsics, config)
     s = keyframe_samples(
-        frames, start, following, network.predict(kf.image).probabilities, config, pixels, rng
+        frames, start, following, network.predict(kf.image, kf.intrinsics).probabilities, config, pixels, rng
     )
     if s is None:
         return None
@@ -361,7 +361,7 @@ def _collect(sources, network, config, args, log, t0):
         starts = list(range(0, len(frames) - args.following, args.every))
         n_held = max(1, int(round(args.holdout * len(starts))))
         for j, start in enumerate(starts):
-            prior = network.predict(frames[start].image)
+            prior = network.predict(frames[start].image, frames[start].intrinsics)
             s = keyframe_samples(frames, start, args.following, prior.probabilities, config, args.pixels, rng)
             if s is None:
                 continue
@@ -515,7 +515,7 @@ def main(argv=None) -> int:
     if not args.no_l1:
         rows = {"paper": [], best: []}
         for _name, frames, start in held_keyframes:
-            prior = network.predict(frames[start].image)
+            prior = network.predict(frames[start].image, frames[start].intrinsics)
             rows["paper"].append(mapper_l1(frames, start, args.following, prior, config, None, lambda_normal))
             rows[best].append(mapper_l1(frames, start, args.following, prior, config, chosen, lambda_normal))
         for m, r in rows.items():
@@ -530,7 +530,12 @@ def main(argv=None) -> int:
     if args.regulariser_study:
         rows = [
             regulariser_study(
-                frames, start, args.following, network.predict(frames[start].image), config, chosen
+                frames,
+                start,
+                args.following,
+                network.predict(frames[start].image, frames[start].intrinsics),
+                config,
+                chosen,
             )
             for _name, frames, start in held_keyframes
         ]

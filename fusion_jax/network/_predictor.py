@@ -10,6 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from .._bins import scale_depth_distribution
+from .._camera import Intrinsics
 from .._config import FusionConfig
 from .._prior import Prior, constant_prior
 from ._checkpoint import Checkpoint, CheckpointError, load_checkpoint
@@ -76,15 +78,39 @@ class PriorNetwork:
         """Raw network outputs for a batch of RGB [0, 1] images."""
         return self._apply(self.variables, jnp.asarray(images, jnp.float32))
 
-    def predict(self, image: Float[ArrayLike, "H W 3"]) -> Prior:
-        """Prior for one RGB image in [0, 1]: softmax probabilities, unit normals, sigmoid boundaries."""
+    @property
+    def canonical_focal(self) -> float | None:
+        """The focal length (pixels, at the network's width) its depth is predicted for; None for a network
+        trained on metric depth as it is (train/_data.py explains the convention)."""
+        f = self.metadata.get("canonical_focal")
+        return None if f is None else float(f)
+
+    def predict(self, image: Float[ArrayLike, "H W 3"], intrinsics: Intrinsics | None = None) -> Prior:
+        """Prior for one RGB image in [0, 1]: softmax probabilities, unit normals, sigmoid boundaries.
+
+        ``intrinsics`` are the image's (at its size). A network with a canonical focal length f_c needs
+        them: its distribution is over d_c = d f_c / f_x, mapped back to metres by
+        ``scale_depth_distribution(p, f_x / f_c)``. The image is assumed to be at the network's resolution
+        (or of its aspect ratio, with intrinsics at that size).
+        """
         image = jnp.asarray(image, jnp.float32)
         if image.ndim != 3 or image.shape[-1] != 3:
             raise ValueError(f"image must be (H, W, 3) RGB, got shape {image.shape}")
+        f_c = self.canonical_focal
+        if f_c is not None and intrinsics is None:
+            raise ValueError(
+                f"intrinsics: this network predicts depth for a focal length of {f_c:g} px at width "
+                f"{self.metadata['width']}; pass the image's intrinsics"
+            )
         out = self.outputs(image[None])
         offset = float(self.metadata.get("boundary_logit_offset", 0.0))
+        probabilities = jax.nn.softmax(out["logits"][0], axis=-1)
+        if f_c is not None:
+            # fx at the network's width: the focal length in the units f_c is given in.
+            fx = intrinsics.fx * (float(self.metadata["width"]) / image.shape[1])
+            probabilities = scale_depth_distribution(probabilities, fx / f_c, self.config)
         return Prior(
-            jax.nn.softmax(out["logits"][0], axis=-1),
+            probabilities,
             out["normals"][0],
             # The calibration offset of `python -m train.calibrate` (0 for an uncalibrated checkpoint).
             jax.nn.sigmoid(out["boundary_logits"][0] + offset),
