@@ -183,3 +183,154 @@ def test_reuse_replace_and_refuse(tmp_path):
     assert (other / "keep.txt").read_text() == "mine"
     with pytest.raises(DataError, match="num_frames"):
         write_synthetic_sequence(tmp_path / "z", num_frames=0)
+
+
+# --- opt-in realism (photo textures, lights, sensor noise) ------------------------------------------------
+
+# sha256 of the decoded arrays of the first frame of the default seed-2020 160x120 sequence, computed with the
+# generator before the realism options existed: the default output must never change (eval scene, tests).
+DEFAULT_2020_SHA256 = {
+    "rgb": "69544a8707b1a79ebed5e41b4b378894a1d2017362c0ce74988e93fea9aa4449",
+    "depth": "b23cc38ccc3fba25ee25ceecf9a39589e2958e1991b606a6bc8f13901c904f6c",
+    "normals": "6a66f27a729911972f62f192c3d5fbd35ac0c0212e6520af4f6817c16efa588b",
+    "boundaries": "7a9e066b97a2b45e6f2eb48b703caa88213e85b1af76c5bface1dca20c8742b5",
+}
+SUBS = ("rgb", "depth", "normals", "boundaries")
+
+
+def _files(path) -> dict:
+    """Every file of a sequence folder (relative name -> bytes)."""
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+def _first(path, sub) -> np.ndarray:
+    return cv2.imread(str(sorted((path / sub).iterdir())[0]), cv2.IMREAD_UNCHANGED)
+
+
+@pytest.fixture(scope="module")
+def photos(tmp_path_factory):
+    """Two tiny real PNG photos of distinct solid colours (RGB), as files on disk."""
+    d = tmp_path_factory.mktemp("photos")
+    colours = {"orange.png": (220, 110, 30), "blue.png": (40, 90, 210)}
+    for name, rgb in colours.items():
+        img = np.zeros((30, 40, 3), np.uint8)
+        img[:] = rgb[::-1]  # cv2 writes BGR
+        assert cv2.imwrite(str(d / name), img)
+    return [d / n for n in colours], [np.array(c, float) for c in colours.values()]
+
+
+def test_default_output_unchanged(tmp_path):
+    import hashlib
+
+    a = write_synthetic_sequence(tmp_path / "a", seed=DEFAULT_EVAL_SEED, num_frames=2, width=160, height=120)
+    for sub in SUBS:
+        got = hashlib.sha256(np.ascontiguousarray(_first(a, sub)).tobytes()).hexdigest()
+        assert got == DEFAULT_2020_SHA256[sub], sub
+    b = write_synthetic_sequence(
+        tmp_path / "b",
+        seed=DEFAULT_EVAL_SEED,
+        num_frames=2,
+        width=160,
+        height=120,
+        realistic=False,
+        photos=None,
+    )
+    assert _files(a) == _files(b)  # every file, scene.json included
+    assert set(json.loads((a / "scene.json").read_text())) == {
+        "generator",
+        "version",
+        "seed",
+        "num_frames",
+        "width",
+        "height",
+    }
+
+
+def test_photo_textures_come_from_the_photos(tmp_path, photos):
+    paths, colours = photos
+    seed = 5
+    out = write_synthetic_sequence(tmp_path / "p", seed=seed, num_frames=1, width=96, height=72, photos=paths)
+    rgb = _first(out, "rgb")[..., ::-1].reshape(-1, 3).astype(float)
+    chroma = rgb / np.maximum(rgb.sum(axis=1, keepdims=True), 1)
+    # Not realistic: grey shading, so a pixel's chroma is its albedo's: a photo's or a flat face's colour.
+    flat = [f["c0"] for b in make_scene(seed)["boxes"] for f in b["faces"] if f["kind"] == "flat"]
+    refs = [c / c.sum() for c in colours] + [c / c.sum() for c in flat]
+    dist = np.stack([np.abs(chroma - r).max(axis=1) for r in refs], axis=1)
+    assert np.all(dist.min(axis=1) < 0.04)  # no procedural two-colour blend left anywhere
+    nearest = dist.argmin(axis=1)
+    assert np.mean(nearest == 0) > 0.05 and np.mean(nearest == 1) > 0.05  # both photos are used
+    assert np.mean(nearest >= 2) > 0.02  # some faces stay flat
+    meta = json.loads((out / "scene.json").read_text())
+    assert meta["photos"]["count"] == 2 and "realistic" not in meta
+
+
+def test_realistic_noise_and_holes_with_exact_ground_truth(tmp_path, photos):
+    kw = {"seed": 6, "num_frames": 2, "width": 128, "height": 96}
+    clean = write_synthetic_sequence(tmp_path / "clean", **kw)
+    real = write_synthetic_sequence(tmp_path / "real", realistic=True, photos=photos[0], **kw)
+    for sub in ("normals", "boundaries"):  # exact: from the clean geometry
+        assert _files(clean / sub) == _files(real / sub)
+    d0 = _first(clean, "depth").astype(float) / 5000
+    d1 = _first(real, "depth").astype(float) / 5000
+    holes = (d0 > 0) & (d1 == 0)
+    assert 0.02 < holes.mean() < 0.4
+    b = _first(clean, "boundaries") > 0
+    assert holes[cv2.dilate(b.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0].mean() > 2 * holes.mean()
+    both = (d0 > 0) & (d1 > 0) & ~b
+    err = (d1 - d0)[both]
+    assert np.mean(err != 0) > 0.9 and np.abs(np.median(err)) < 0.005
+    near = both & (d0 < 1.5)  # noise + quantisation about as a Kinect's there: a few mm
+    assert 0.0008 < np.std((d1 - d0)[near]) < 0.006
+    assert np.mean((d1 == 0)[d0 > 4.5]) > 0.1  # far dropouts
+    # Sensor noise: the solid-colour photos and the flat faces are smooth without it, never with it.
+    smooth = write_synthetic_sequence(tmp_path / "smooth", photos=photos[0], **kw)
+
+    def flat_fraction(path):
+        grey = _first(path, "rgb").astype(np.float32).mean(axis=-1)
+        mean = cv2.blur(grey, (5, 5))
+        std = np.sqrt(np.maximum(cv2.blur(grey * grey, (5, 5)) - mean * mean, 0))
+        return np.mean(std < 1.0)  # in 8-bit levels
+
+    assert flat_fraction(smooth) > 0.3 and flat_fraction(real) < 0.01
+    assert json.loads((real / "scene.json").read_text())["realistic"] is True
+
+
+def test_realistic_deterministic_and_multi_view_consistent(tmp_path, photos):
+    kw = {"seed": 8, "num_frames": 4, "width": 128, "height": 96, "realistic": True, "photos": photos[0]}
+    a = write_synthetic_sequence(tmp_path / "a", **kw)
+    b = write_synthetic_sequence(tmp_path / "b", **kw)
+    assert _files(a) == _files(b)
+    c = write_synthetic_sequence(tmp_path / "c", **{**kw, "photos": photos[0][::-1]})
+    assert _files(a / "rgb") != _files(c / "rgb")
+    seq = load_tum(a)
+    _, unoccluded, _, identity = warp_errors(seq.frames[0], seq.frames[3])
+    assert unoccluded < 0.5 * identity  # Lambertian lighting: still photometrically consistent
+
+
+def test_cache_regenerated_when_realism_options_change(tmp_path, photos):
+    out = tmp_path / "s"
+    kw = {"seed": 1, "num_frames": 1, "width": 48, "height": 36}
+
+    def meta():
+        return json.loads((out / "scene.json").read_text())
+
+    write_synthetic_sequence(out, **kw)
+    assert "realistic" not in meta() and "photos" not in meta()
+    write_synthetic_sequence(out, realistic=True, **kw)
+    assert meta()["realistic"] is True
+    write_synthetic_sequence(out, realistic=True, photos=photos[0], **kw)
+    key = meta()["photos"]
+    stamp = (out / "scene.json").stat().st_mtime_ns
+    write_synthetic_sequence(out, realistic=True, photos=photos[0], **kw)
+    assert (out / "scene.json").stat().st_mtime_ns == stamp  # same options: reused
+    changed = tmp_path / "changed.png"
+    img = cv2.imread(str(photos[0][0]))
+    img[0, 0] = 0
+    cv2.imwrite(str(changed), img)
+    write_synthetic_sequence(out, realistic=True, photos=[changed, photos[0][1]], **kw)
+    assert meta()["photos"]["sha256"] != key  # other photo content: regenerated
+    write_synthetic_sequence(out, **kw)
+    assert "realistic" not in meta() and "photos" not in meta()
+    for bad in (str(photos[0][0]), [], [tmp_path / "missing.png"]):
+        with pytest.raises(DataError, match="photo"):
+            write_synthetic_sequence(tmp_path / "bad", photos=bad, **kw)

@@ -14,12 +14,19 @@ at 3x the frame rate, the frame times among the samples), ``intrinsics.txt`` (``
 channel R = n.x, G = n.y, B = n.z; (0, 0, 0) = none), ``boundaries/<t>.png`` (8-bit, 255 = occlusion
 boundary, from ``boundaries_from_depth`` at full resolution) and ``scene.json`` (generator, version, seed...).
 
+Opt-in realism for training data (``write_synthetic_sequence(photos=..., realistic=True)``, see
+``dress_scene``): textures cropped from real photos, coloured point lights with ambient and soft occlusion
+(still Lambertian), camera noise in the rgb files and Kinect-like noise, quantisation and holes in the depth
+files. Off by default; the default output is exactly that of the procedural generator.
+
 ``DEFAULT_EVAL_SEED`` is the embedded evaluation scene: training must never use it (train on other seeds).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
@@ -197,6 +204,13 @@ def render(scene: dict, world_from_camera: np.ndarray, width: int, height: int, 
 
     ``intrinsics`` (fx, fy, cx, cy) defaults to fx = fy = 525 x width/640 and the image centre.
     """
+    return _render(scene, world_from_camera, width, height, intrinsics)[:3]
+
+
+def _render(scene: dict, world_from_camera: np.ndarray, width: int, height: int, intrinsics=None):
+    """``render``'s outputs plus (H,W) float32 ``ir_loss``: the view-independent part of the probability that
+    a depth sensor returns nothing there (dark or specular surfaces; 0 unless the scene is ``dress``ed
+    realistic)."""
     fx, fy, cx, cy = intrinsics or default_intrinsics(width, height)
     rot, org = world_from_camera[:3, :3], world_from_camera[:3, 3]
     v, u = np.meshgrid(np.arange(height, dtype=np.float64), np.arange(width, dtype=np.float64), indexing="ij")
@@ -265,6 +279,7 @@ def render(scene: dict, world_from_camera: np.ndarray, width: int, height: int, 
     pts = org + dirs * np.where(hit, best_t, 0.0)[:, None]
     color = np.zeros((n, 3))
     normals_c = np.zeros((n, 3))
+    ir_loss = np.zeros(n)
     light = scene["light"]
     # Shade surface by surface: one sort groups the pixels by (box, face).
     key = np.where(hit, best_key, -1)
@@ -283,14 +298,22 @@ def render(scene: dict, world_from_camera: np.ndarray, width: int, height: int, 
         rel = pts[sel] - box["c"]
         a, b = (_dot(rel, box["r"][:, k]) for k in range(3) if k != axis)  # surface coordinates (m)
         surf = box["faces"][fi]
-        wgt = _texture(surf["kind"], a, b, surf)[:, None]
-        albedo = surf["c0"] * (1 - wgt) + surf["c1"] * wgt
-        # View-independent shading from a point light (cosine and gentle falloff) plus ambient.
-        to_l = light - pts[sel]
-        dist = np.sqrt(_dot(to_l * to_l, np.ones(3)))
-        cos = np.abs(_dot(to_l, nw)) / dist  # abs: both sides of a thin panel are lit
-        shade = 0.45 + 0.55 * cos / (1 + 0.05 * dist**2)
-        color[sel] = albedo * shade[:, None]
+        if "photo" in surf:
+            albedo = _photo_albedo(scene["photos"][surf["photo"]], a, b, surf)
+        else:
+            wgt = _texture(surf["kind"], a, b, surf)[:, None]
+            albedo = surf["c0"] * (1 - wgt) + surf["c1"] * wgt
+        if "lights" in scene:
+            loc = [_dot(rel, box["r"][:, k]) for k in range(3)]  # box-frame coordinates (for the occlusion)
+            color[sel] = albedo * _shade(scene, bi, fi, nw, pts[sel], loc)
+            ir_loss[sel] = _ir_loss(surf, albedo, a, b)
+        else:
+            # View-independent shading from a point light (cosine and gentle falloff) plus ambient.
+            to_l = light - pts[sel]
+            dist = np.sqrt(_dot(to_l * to_l, np.ones(3)))
+            cos = np.abs(_dot(to_l, nw)) / dist  # abs: both sides of a thin panel are lit
+            shade = 0.45 + 0.55 * cos / (1 + 0.05 * dist**2)
+            color[sel] = albedo * shade[:, None]
         nc = rot.T @ nw  # camera frame
         # Face the camera: n . ray < 0 (flip per pixel: a thin panel is seen from either side).
         towards = _dot(dirs_c[sel], nc) > 0
@@ -300,6 +323,7 @@ def render(scene: dict, world_from_camera: np.ndarray, width: int, height: int, 
         np.clip(color, 0, 1).reshape(height, width, 3).astype(np.float32),
         depth.reshape(height, width).astype(np.float32),
         normals_c.reshape(height, width, 3).astype(np.float32),
+        ir_loss.reshape(height, width).astype(np.float32),
     )
 
 
@@ -319,11 +343,252 @@ def default_intrinsics(width: int, height: int) -> tuple[float, float, float, fl
     return (FOCAL * s, FOCAL * height / 480.0, (width - 1) / 2.0, (height - 1) / 2.0)
 
 
+# --- realism (opt-in): photo textures, coloured lights, sensor noise and holes -------------------------
+
+PHOTO_SIDE = 480  # photos are downsampled once to this longer side: enough texels, ~0.5 MB each as uint8
+KINECT_BF = 0.075 * 580.0  # Kinect v1 baseline (m) x focal (px at 640x480): its disparity-to-depth constant
+_LUMA = np.array([0.2126, 0.7152, 0.0722])
+# Approximate sRGB colour of black-body light (warm bulbs to daylight), interpolated in kelvin.
+_KELVIN = np.array([2700.0, 3500.0, 4500.0, 5500.0, 6500.0])
+_KELVIN_RGB = np.array(
+    [[1.0, 0.72, 0.42], [1.0, 0.80, 0.60], [1.0, 0.89, 0.79], [1.0, 0.96, 0.92], [1.0, 1.0, 1.0]]
+)
+
+
+def _light_colour(kelvin: float) -> np.ndarray:
+    """RGB of a light of this colour temperature at unit luminance (the temperature sets hue, not power)."""
+    rgb = np.array([np.interp(kelvin, _KELVIN, _KELVIN_RGB[:, c]) for c in range(3)])
+    return rgb / (rgb @ _LUMA)
+
+
+def _load_photo(path: str | Path) -> np.ndarray:
+    """One photo as RGB uint8, area-downsampled to at most PHOTO_SIDE on its longer side (small in memory)."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DataError(f"cannot read photo {path}")
+    h, w = img.shape[:2]
+    s = PHOTO_SIDE / max(h, w)
+    if s < 1:
+        img = cv2.resize(img, (max(2, round(w * s)), max(2, round(h * s))), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(img[..., ::-1])  # cv2 reads BGR
+
+
+def _photos_key(photos) -> dict:
+    """Cache key of a photo list: its length and a digest of the files' bytes in order (not their paths)."""
+    total = hashlib.sha256()
+    for p in photos:
+        try:
+            total.update(hashlib.sha256(Path(p).read_bytes()).digest())
+        except OSError as e:
+            raise DataError(f"cannot read photo {p}: {e}") from e
+    return {"count": len(photos), "sha256": total.hexdigest()}
+
+
+def dress_scene(scene: dict, seed: int, photos=None, realistic: bool = False) -> dict:
+    """A copy of ``make_scene``'s scene with the opt-in realism; ``scene`` itself is not changed.
+
+    ``photos`` (image paths): every textured face gets a crop of one photo (chosen by the seed) in place of
+    its procedural texture; only the chosen photos are loaded, each once. ``realistic``: 1-3 point lights of
+    random colour temperature, a coloured ambient term, a soft occlusion darkening, per-surface depth-sensor
+    dropout (dark, specular) and the sensor parameters ``write_synthetic_sequence`` applies. All draws come
+    from an own random stream, so ``make_scene``'s geometry, the procedural textures and the default output
+    are exactly as without it.
+    """
+    rng = np.random.default_rng([int(seed), 0x7E47])
+    scene = dict(scene)
+    n_photos = len(photos) if photos else 0
+    chosen: dict[int, int] = {}  # photo list index -> index into scene["photos"]
+    boxes = []
+    for bi, box in enumerate(scene["boxes"]):
+        faces = []
+        for fi, surf in enumerate(box["faces"]):
+            surf = dict(surf)
+            if n_photos and surf["kind"] != "flat":  # flat faces stay textureless
+                surf["photo"] = chosen.setdefault(int(rng.integers(n_photos)), len(chosen))
+                surf["crop"] = (*rng.uniform(0, 1, 2), *rng.uniform(0.5, 1.0, 2))  # x0, y0, w, h fractions
+                surf["texels_per_m"] = float(rng.uniform(90.0, 300.0))  # tiles 0.8-5 m
+                surf["offset"] = rng.uniform(0, 1000, 2)
+                surf["swap"] = bool(rng.integers(2))  # the photo's rows along either surface axis
+                surf["gain"] = float(rng.uniform(0.8, 1.15))
+            if realistic:
+                # Shiny surfaces: some furniture, the floor more often (polished tiles, wood).
+                surf["specular"] = bool(rng.random() < (0.35 if (bi, fi) == (0, 4) else 0.12))
+                surf["ir_seed"] = int(rng.integers(0, 2**20))
+            faces.append(surf)
+        boxes.append(dict(box, faces=faces))
+    scene["boxes"] = boxes
+    if chosen:
+        scene["photos"] = [None] * len(chosen)
+        for k, j in chosen.items():
+            scene["photos"][j] = _load_photo(photos[k])
+    if realistic:
+        n_lights = int(rng.integers(1, 4))
+        power = rng.uniform(0.5, 1.0, n_lights)
+        power *= rng.uniform(0.8, 1.1) / power.sum()
+        scene["lights"] = [
+            {
+                "pos": np.array([rng.uniform(-2.2, 2.2), rng.uniform(-1.0, 3.8), rng.uniform(2.0, 2.6)]),
+                "rgb": _light_colour(rng.uniform(2700.0, 6500.0)) * power[k],
+            }
+            for k in range(n_lights)
+        ]
+        scene["ambient"] = _light_colour(rng.uniform(4000.0, 7000.0)) * rng.uniform(0.22, 0.35)
+        scene["exposure"] = float(rng.uniform(1.3, 1.7))
+        # Boxes standing on the floor (not the room, not the floating panels): their contacts are darkened.
+        scene["on_floor"] = [
+            i for i, b in enumerate(boxes) if not b["inside"] and abs(b["c"][2] - b["e"][2]) < 1e-9
+        ]
+        scene["camera"] = {
+            "blur": float(rng.uniform(0.3, 0.7)),  # lens/demosaic blur, sigma in output pixels
+            "vignette": float(rng.uniform(0.1, 0.3)),  # brightness loss at the image corners
+            "shot": float(rng.uniform(2e-4, 8e-4)),  # shot-noise variance per unit intensity
+            "read": float(rng.uniform(0.003, 0.008)),  # Gaussian read-noise sigma
+        }
+    return scene
+
+
+def _mirror(i: np.ndarray, n: int) -> np.ndarray:
+    """Integer texel index i folded into [0, n) by mirrored tiling (continuous across the tile seams)."""
+    m = i % (2 * n)
+    return np.where(m < n, m, 2 * n - 1 - m)
+
+
+def _photo_albedo(photo: np.ndarray, a: np.ndarray, b: np.ndarray, surf: dict) -> np.ndarray:
+    """(N, 3) colour in [0, 1] of a photo crop at surface coordinates (a, b) in metres (bilinear, mirrored).
+
+    Mapped in surface coordinates, like the procedural textures, so the texture sticks to the surface and
+    every view sees the same colour at the same point.
+    """
+    h, w = photo.shape[:2]
+    fx0, fy0, fw, fh = surf["crop"]
+    cw, ch = max(2, round(fw * w)), max(2, round(fh * h))
+    x0, y0 = round(fx0 * (w - cw)), round(fy0 * (h - ch))
+    if surf["swap"]:
+        a, b = b, a
+    s = surf["texels_per_m"]
+    x, y = a * s + surf["offset"][0], -b * s + surf["offset"][1]  # -b: a wall's up is the photo's up
+    ix, iy = np.floor(x), np.floor(y)
+    fx, fy = (x - ix)[:, None], (y - iy)[:, None]
+    ix, iy = ix.astype(np.int64), iy.astype(np.int64)
+    xa, xb = _mirror(ix, cw) + x0, _mirror(ix + 1, cw) + x0
+    ya, yb = _mirror(iy, ch) + y0, _mirror(iy + 1, ch) + y0
+    top = photo[ya, xa] * (1 - fx) + photo[ya, xb] * fx
+    bottom = photo[yb, xa] * (1 - fx) + photo[yb, xb] * fx
+    return np.clip((top * (1 - fy) + bottom * fy) * (surf["gain"] / 255.0), 0.0, 1.0)
+
+
+def _occlusion(scene: dict, bi: int, fi: int, pts: np.ndarray, loc: list) -> np.ndarray:
+    """(N,) soft ambient-occlusion-like factor in (0, 1]: darker near room edges/corners and box contacts.
+
+    Analytic (no rays, so cheap): exponential falloff with the distance to the adjacent walls, to the
+    footprint of a box standing on the floor, or (on a box's sides) to the floor. A function of the surface
+    point only, so it is view-independent.
+    """
+    box = scene["boxes"][bi]
+    axis = fi // 2
+    ao = np.ones(len(pts))
+    if box["inside"]:
+        for k in range(3):
+            if k != axis:
+                ao *= 1 - 0.45 * np.exp(-(box["e"][k] - np.abs(loc[k])) / 0.25)
+        if fi == 4:  # the floor: darkened around every box standing on it
+            for oi in scene["on_floor"]:
+                other = scene["boxes"][oi]
+                rel = pts - other["c"]
+                out = [np.maximum(np.abs(_dot(rel, other["r"][:, k])) - other["e"][k], 0.0) for k in range(2)]
+                ao *= 1 - 0.55 * np.exp(-np.hypot(out[0], out[1]) / 0.12)
+    elif bi in scene["on_floor"] and axis != 2:
+        ao *= 1 - 0.35 * np.exp(-pts[:, 2] / 0.12)
+    return ao
+
+
+def _shade(scene: dict, bi: int, fi: int, nw: np.ndarray, pts: np.ndarray, loc: list) -> np.ndarray:
+    """(N, 3) Lambertian irradiance: coloured point lights (cosine, soft falloff) plus ambient x occlusion.
+
+    No specular term and no view-dependent effect, so a point has the same colour in every view (the
+    photometric cost volume's assumption).
+    """
+    box = scene["boxes"][bi]
+    n_lit = -nw if box["inside"] else nw  # the visible side: the room's faces look inwards
+    thin = box["e"].min() < 0.02  # a thin panel is seen, and lit, from both sides
+    direct = np.zeros((len(pts), 3))
+    for light in scene["lights"]:
+        to_l = light["pos"] - pts
+        d2 = _dot(to_l * to_l, np.ones(3))
+        cos = _dot(to_l, n_lit) / np.sqrt(d2)
+        cos = np.abs(cos) if thin else np.maximum(cos, 0.0)
+        direct += (cos / (1 + 0.08 * d2))[:, None] * light["rgb"]
+    ao = _occlusion(scene, bi, fi, pts, loc)[:, None]
+    return scene["exposure"] * (scene["ambient"] * ao + direct * np.sqrt(ao))
+
+
+def _ir_loss(surf: dict, albedo: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N,) view-independent probability of no depth: dark albedo, and blotches on specular surfaces."""
+    p = np.clip((0.1 - albedo @ _LUMA) / 0.07, 0.0, 1.0) * 0.8  # too little structured light comes back
+    if surf.get("specular"):
+        # Reflections send the pattern away in patches; fixed on the surface (stable across views).
+        blotch = _value_noise(a * 3.0, b * 3.0, surf["ir_seed"], octaves=2)
+        p = np.maximum(p, np.clip((blotch - 0.55) / 0.08, 0.0, 1.0))
+    return p
+
+
+def _sensor_rgb(rgb: np.ndarray, cam: dict, rng: np.random.Generator) -> np.ndarray:
+    """Camera-like image: slight blur, vignetting, then shot (signal-dependent) plus Gaussian read noise."""
+    h, w = rgb.shape[:2]
+    img = cv2.GaussianBlur(rgb, (0, 0), cam["blur"])
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    cx, cy = (w - 1) / 2, (h - 1) / 2
+    r2 = ((u - cx) ** 2 + (v - cy) ** 2) / (cx * cx + cy * cy)
+    img = img * (1 - cam["vignette"] * r2)[..., None]
+    sigma = np.sqrt(cam["shot"] * np.maximum(img, 0) + cam["read"] ** 2)
+    return np.clip(img + sigma * rng.standard_normal(img.shape, dtype=np.float32), 0.0, 1.0)
+
+
+def kinect_sigma(z: np.ndarray) -> np.ndarray:
+    """Kinect v1 axial depth noise (m) at depth z (m): 0.0012 + 0.0019 (z - 0.4)^2 (Nguyen et al. 2012)."""
+    return 0.0012 + 0.0019 * (z - 0.4) ** 2
+
+
+def _sensor_depth(depth, normals, ir_loss, intrinsics, rng: np.random.Generator) -> np.ndarray:
+    """Kinect-like depth (float64 m, 0 = none) from the exact render.
+
+    Holes at grazing angles, on dark/specular surfaces (``ir_loss``), in thin bands on the far side of depth
+    discontinuities (the projector's shadow and mixed pixels), random dropouts beyond ~4 m and below the
+    0.45 m minimum range; depth-dependent Gaussian noise, then quantised in 1/8-pixel disparity as a Kinect.
+    """
+    h, w = depth.shape
+    z = depth.astype(np.float64)
+    valid = z > 0
+    fx, fy, cx, cy = intrinsics
+    v, u = np.mgrid[0:h, 0:w]
+    ray = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones((h, w))], axis=-1)
+    cos_inc = np.abs(np.sum(normals * ray, axis=-1)) / np.linalg.norm(ray, axis=-1)
+    p = np.maximum(ir_loss, np.clip((0.25 - cos_inc) / 0.12, 0.0, 1.0))  # grazing: the pattern smears out
+    p = np.maximum(p, np.clip((z - 4.0) / 2.0, 0.0, 1.0) * 0.5)  # far: too little light comes back
+    r = max(1, round(w / 320))
+    nearest = cv2.erode(np.where(valid, depth, np.inf).astype(np.float32), np.ones((3, 2 * r + 1), np.uint8))
+    band = valid & (z - nearest > 0.03 * z + 0.02)
+    p = np.where(band, np.maximum(p, 0.9), p)
+    keep = valid & (rng.random((h, w)) >= p)
+    z = z + kinect_sigma(z) * rng.standard_normal((h, w))
+    disparity = np.round(KINECT_BF / np.maximum(z, 1e-3) * 8.0) / 8.0
+    z = KINECT_BF / np.maximum(disparity, 1e-9)
+    return np.where(keep & (z >= 0.45), z, 0.0)
+
+
 # --- writing --------------------------------------------------------------------------------------
 
 
-def _scene_meta(seed: int, num_frames: int, width: int, height: int) -> dict:
-    return {
+def _scene_meta(
+    seed: int,
+    num_frames: int,
+    width: int,
+    height: int,
+    realistic: bool = False,
+    photos_key: dict | None = None,
+) -> dict:
+    """scene.json's content, also the cache key: a folder whose scene.json differs is regenerated."""
+    meta = {
         "generator": "fusion_jax.data.synthetic",
         "version": VERSION,
         "seed": seed,
@@ -331,6 +596,12 @@ def _scene_meta(seed: int, num_frames: int, width: int, height: int) -> dict:
         "width": width,
         "height": height,
     }
+    # The realism keys only when used: the default folders' scene.json (and cache key) stay as they were.
+    if realistic:
+        meta["realistic"] = True
+    if photos_key is not None:
+        meta["photos"] = photos_key
+    return meta
 
 
 def _read_meta(folder: Path) -> dict | None:
@@ -350,8 +621,12 @@ def _write_png(path: Path, img: np.ndarray) -> None:
         raise DataError(f"cannot write {path}")
 
 
-def _write_into(folder: Path, seed: int, num_frames: int, width: int, height: int) -> None:
+def _write_into(
+    folder: Path, seed: int, num_frames: int, width: int, height: int, photos, realistic: bool, meta: dict
+) -> None:
     scene = make_scene(seed)
+    if photos or realistic:
+        scene = dress_scene(scene, seed, photos, realistic)
     for sub in ("rgb", "depth", "normals", "boundaries"):
         (folder / sub).mkdir()
     fx, fy, cx, cy = default_intrinsics(width, height)
@@ -372,12 +647,18 @@ def _write_into(folder: Path, seed: int, num_frames: int, width: int, height: in
     for i in range(num_frames):
         ts = _frame_time(3 * i)
         dts = f"{float(ts) + (0.004 if i % 2 == 0 else -0.003):.6f}"  # a few ms off, as a real Kinect
-        rgb, depth, normals = render(scene, camera_pose(scene, s_of(float(ts))), width, height)
+        rgb, depth, normals, ir_loss = _render(scene, camera_pose(scene, s_of(float(ts))), width, height)
+        sensed_rgb, sensed = rgb, depth
+        if realistic:
+            # The sensor effects go into the rgb and depth files only; normals and boundaries stay exact.
+            rng = np.random.default_rng([seed, 0x5E45, i])
+            sensed_rgb = _sensor_rgb(rgb, scene["camera"], rng)
+            sensed = _sensor_depth(depth, normals, ir_loss, default_intrinsics(width, height), rng)
         _write_png(
             folder / "rgb" / f"{ts}.png",
-            cv2.cvtColor(np.round(rgb * 255).astype(np.uint8), cv2.COLOR_RGB2BGR),
+            cv2.cvtColor(np.round(sensed_rgb * 255).astype(np.uint8), cv2.COLOR_RGB2BGR),
         )
-        raw = np.round(depth.astype(np.float64) * 5000.0)
+        raw = np.round(sensed.astype(np.float64) * 5000.0)
         raw[raw > 65535] = 0  # beyond 13.1 m cannot be stored: missing
         _write_png(folder / "depth" / f"{dts}.png", raw.astype(np.uint16))
         enc = np.round((normals.astype(np.float64) + 1) / 2 * 65535).astype(np.uint16)
@@ -391,15 +672,28 @@ def _write_into(folder: Path, seed: int, num_frames: int, width: int, height: in
     (folder / "depth.txt").write_text("\n".join(depth_lines) + "\n")
     (folder / "groundtruth.txt").write_text("\n".join(gt_lines) + "\n")
     # scene.json last: its presence marks a complete folder.
-    (folder / "scene.json").write_text(
-        json.dumps(_scene_meta(seed, num_frames, width, height), indent=1) + "\n"
-    )
+    (folder / "scene.json").write_text(json.dumps(meta, indent=1) + "\n")
 
 
 def write_synthetic_sequence(
-    out_dir: str | Path, *, seed: int = 0, num_frames: int = 30, width: int = 640, height: int = 480
+    out_dir: str | Path,
+    *,
+    seed: int = 0,
+    num_frames: int = 30,
+    width: int = 640,
+    height: int = 480,
+    photos: Sequence[str | Path] | None = None,
+    realistic: bool = False,
 ) -> Path:
     """Render a synthetic sequence into ``out_dir`` (TUM layout) and return it; reuse it if already there.
+
+    Opt-in realism for training data (the defaults give exactly the original output):
+    ``photos`` (image paths, e.g. real training frames; the caller vouches they are not evaluation data):
+    every textured surface shows a crop of one of them, mapped in surface coordinates, instead of a
+    procedural texture. ``realistic``: coloured point lights, ambient and soft occlusion (still Lambertian),
+    camera noise/blur/vignetting in the rgb files and Kinect-like noise, quantisation and holes in the depth
+    files (normals and boundaries stay exact). Both go into scene.json (photos by count and content digest),
+    so a cached folder written with other options is regenerated.
 
     Atomic: rendered into a temporary sibling folder, then renamed into place, so an interrupted run leaves
     no half folder. An existing folder with a matching ``scene.json`` is reused; one written by this generator
@@ -410,8 +704,15 @@ def write_synthetic_sequence(
             raise DataError(f"{name} must be an int >= {lo}, got {val!r}")
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise DataError(f"seed must be a non-negative int, got {seed!r}")
+    if not isinstance(realistic, bool):
+        raise DataError(f"realistic must be a bool, got {realistic!r}")
+    if photos is not None:
+        if isinstance(photos, str | bytes | Path) or not isinstance(photos, Sequence) or len(photos) == 0:
+            raise DataError(f"photos must be None or a non-empty sequence of image paths, got {photos!r}")
+        photos = list(photos)
     out = Path(out_dir)
-    want = _scene_meta(int(seed), int(num_frames), int(width), int(height))
+    photos_key = _photos_key(photos) if photos is not None else None
+    want = _scene_meta(int(seed), int(num_frames), int(width), int(height), realistic, photos_key)
     if out.exists():
         meta = _read_meta(out)
         if meta == want:
@@ -420,7 +721,7 @@ def write_synthetic_sequence(
             raise DataError(f"{out} exists and is not a synthetic sequence folder (no matching scene.json)")
     try:
         with atomic_dir(out) as tmp:
-            _write_into(tmp, int(seed), int(num_frames), int(width), int(height))
+            _write_into(tmp, int(seed), int(num_frames), int(width), int(height), photos, realistic, want)
     except OSError:
         # Someone else finished the same folder first: keep theirs if it matches.
         if _read_meta(out) != want:
