@@ -6,6 +6,7 @@ import pytest
 from fusion_jax import FusionConfig
 from fusion_jax.data import DEFAULT_EVAL_SEED, DataError
 from train._data import (
+    REALISTIC_FIRST_SEED,
     Augmentation,
     BatchSampler,
     Prefetcher,
@@ -15,6 +16,7 @@ from train._data import (
     mean_bin_histogram,
     synthetic_seeds,
     validation_batches,
+    write_photos,
 )
 
 CFG = FusionConfig(num_bins=16, width=32, height=24)
@@ -130,3 +132,22 @@ def test_dvmvs_source_holds_out_its_tail(shared_data):
     assert src.train.names[0].startswith("dvmvs_000/")
     assert np.all(src.train.focals > 0) and np.ptp(src.train.focals) == 0
     assert (src.train.depths > 0).mean() > 0.5
+
+
+def test_realistic_rooms_textured_with_training_frames_only(shared_data, tmp_path):
+    """realistic:N rooms take their photos from every 10th *training* frame of the real sources."""
+    kitchen = load_source(
+        SourceSpec("7scenes", str(shared_data / "7scenes" / "redkitchen_even500")), CFG, max_frames=20
+    )
+    photos = write_photos([kitchen], tmp_path / "photos")
+    assert [p.stem for p in photos] == [n.replace("/", "__") for n in kitchen.train.names[::10]]
+    held_out = {n.replace("/", "__") for n in kitchen.val.names}
+    assert held_out and not held_out & {p.stem for p in photos}
+    with pytest.raises(DataError, match="needs real training frames"):
+        load_source(SourceSpec.parse("realistic:1"), CFG, synthetic_dir=tmp_path)
+    room = load_source(
+        SourceSpec.parse("realistic:1:0.5"), CFG, synthetic_dir=tmp_path, synthetic_frames=4, photos=photos
+    )
+    assert len(room.train) == 3 and room.train.names[0].startswith(f"seed{REALISTIC_FIRST_SEED:04d}")
+    # Kinect-like holes (a large share at 32x24, where the 1-2 px bands at depth jumps are wide)
+    assert 0 < (room.train.depths == 0).mean() < 0.9

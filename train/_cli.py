@@ -24,7 +24,7 @@ from fusion_jax import FusionConfig
 from fusion_jax.data import DataError
 from fusion_jax.network import BACKBONES, CheckpointError, PretrainedError, load_checkpoint
 
-from ._data import DEFAULT_SYNTHETIC_DIR, SourceSpec, load_source, mean_bin_histogram
+from ._data import DEFAULT_SYNTHETIC_DIR, SourceSpec, load_source, mean_bin_histogram, write_photos
 
 
 class _Parser(argparse.ArgumentParser):
@@ -60,7 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         required=True,
         help="KIND:ARG[:WEIGHT]: 7scenes:FOLDER, dvmvs:FOLDER (DeepVideoMVS layout, e.g. HoloLens), "
-        "scannet:FOLDER or synthetic:NUM_SEQUENCES (repeatable)",
+        "scannet:FOLDER, synthetic:NUM_SEQUENCES or realistic:NUM_SEQUENCES (synthetic rooms textured "
+        "with every 10th real training frame of the run, with lights, camera noise and depth holes; "
+        "repeatable)",
     )
     ap.add_argument(
         "--workdir", type=Path, default=Path("runs/prior"), help="orbax checkpoints + metrics.jsonl"
@@ -188,17 +190,24 @@ def _main(argv: list[str] | None) -> int:
         # Weights come from --init-from when given; otherwise ImageNet (or nothing) for the encoder.
         pretrained, note = (None, None) if args.init_from is not None else _resolve_pretrained(args)
         t = time.time()
-        sources = [
-            load_source(
-                s,
+
+        def load(spec, photos=None):
+            return load_source(
+                spec,
                 config,
                 val_fraction=args.val_fraction,
                 synthetic_dir=args.synthetic_dir,
                 synthetic_frames=args.synthetic_frames,
                 max_frames=args.max_frames,
+                photos=photos,
             )
-            for s in args.data
-        ]
+
+        # Real sources first: their training frames texture the realistic rooms.
+        loaded = {i: load(s) for i, s in enumerate(args.data) if s.kind != "realistic"}
+        if any(s.kind == "realistic" for s in args.data):
+            photos = write_photos(list(loaded.values()), args.synthetic_dir / "photos")
+            loaded |= {i: load(s, photos) for i, s in enumerate(args.data) if s.kind == "realistic"}
+        sources = [loaded[i] for i in range(len(args.data))]
         print(
             "data: "
             + ", ".join(

@@ -37,14 +37,18 @@ from fusion_jax.data import (
     write_synthetic_sequence,
 )
 
-KINDS = ("7scenes", "dvmvs", "scannet", "synthetic")
+KINDS = ("7scenes", "dvmvs", "scannet", "synthetic", "realistic")
+# Realistic synthetic rooms use their own seeds, so they are other rooms than the plain synthetic ones.
+REALISTIC_FIRST_SEED = 101
+PHOTO_STRIDE = 10  # every 10th real training frame becomes a texture photo of the realistic rooms
 DEFAULT_SYNTHETIC_DIR = Path.home() / ".cache" / "fusion_jax" / "synthetic"
 
 
 @dataclasses.dataclass(frozen=True)
 class SourceSpec:
     """One ``--data KIND:ARG[:WEIGHT]`` entry. ARG is a folder (7scenes, dvmvs, scannet) or a count
-    (synthetic)."""
+    (synthetic; realistic: synthetic rooms textured with the run's real training frames, with lights,
+    camera noise and Kinect-like depth holes)."""
 
     kind: str
     arg: str
@@ -65,8 +69,8 @@ class SourceSpec:
                 pass
         if not weight > 0:
             raise ValueError(f"--data {text!r}: weight must be > 0")
-        if kind == "synthetic" and not (arg.isdigit() and int(arg) > 0):
-            raise ValueError(f"--data {text!r}: synthetic takes a number of sequences, e.g. synthetic:8:0.5")
+        if kind in ("synthetic", "realistic") and not (arg.isdigit() and int(arg) > 0):
+            raise ValueError(f"--data {text!r}: {kind} takes a number of sequences, e.g. {kind}:8:0.5")
         return SourceSpec(kind, arg, weight)
 
 
@@ -133,9 +137,9 @@ def _split(seq: Sequence, val_fraction: float) -> tuple[Sequence, Sequence]:
     return (Sequence(seq.name, seq.frames[: n - nv]), Sequence(seq.name, seq.frames[n - nv :]))
 
 
-def synthetic_seeds(count: int) -> list[int]:
-    """Seeds 1, 2, ... skipping DEFAULT_EVAL_SEED (the evaluation scene is never trained on)."""
-    seeds, s = [], 1
+def synthetic_seeds(count: int, first: int = 1) -> list[int]:
+    """Seeds first, first + 1, ... skipping DEFAULT_EVAL_SEED (the evaluation scene is never trained on)."""
+    seeds, s = [], first
     while len(seeds) < count:
         if s != DEFAULT_EVAL_SEED:
             seeds.append(s)
@@ -151,18 +155,30 @@ def load_source(
     synthetic_dir: Path = DEFAULT_SYNTHETIC_DIR,
     synthetic_frames: int = 30,
     max_frames: int | None = None,
+    photos: list[Path] | None = None,
 ) -> Source:
-    """Read one source into train/val FrameSets; DataError (one line naming the folder) if unusable."""
+    """Read one source into train/val FrameSets; DataError (one line naming the folder) if unusable.
+    A realistic source needs ``photos`` (see ``write_photos``)."""
     seqs: list[Sequence] = []
-    if spec.kind == "synthetic":
-        for seed in synthetic_seeds(int(spec.arg)):
+    if spec.kind in ("synthetic", "realistic"):
+        realistic = spec.kind == "realistic"
+        if realistic and not photos:
+            raise DataError(
+                f"--data {spec.kind}:{spec.arg}: needs real training frames as photos (add a folder)"
+            )
+        first = REALISTIC_FIRST_SEED if realistic else 1
+        for seed in synthetic_seeds(int(spec.arg), first):
             assert seed != DEFAULT_EVAL_SEED
+            tag = "_realistic" if realistic else ""
             folder = write_synthetic_sequence(
-                Path(synthetic_dir) / f"seed{seed:04d}_{config.width}x{config.height}_{synthetic_frames}",
+                Path(synthetic_dir)
+                / f"seed{seed:04d}_{config.width}x{config.height}_{synthetic_frames}{tag}",
                 seed=seed,
                 num_frames=synthetic_frames,
                 width=config.width,
                 height=config.height,
+                photos=photos if realistic else None,
+                realistic=realistic,
             )
             seqs.append(load_tum(folder, config=config, max_frames=max_frames))
     else:
@@ -177,6 +193,25 @@ def load_source(
     if len(train) == 0:
         raise DataError(f"{spec.arg}: no usable training frames ({spec.kind})")
     return Source(spec, train, val)
+
+
+def write_photos(sources: list[Source], folder: Path) -> list[Path]:
+    """Every PHOTO_STRIDE-th *training* frame of the real sources as a PNG in ``folder``: the textures of
+    the realistic rooms. Held-out frames never become textures, so validation stays unseen."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for s in sources:
+        if s.spec.kind in ("synthetic", "realistic"):
+            continue
+        for i in range(0, len(s.train), PHOTO_STRIDE):
+            path = folder / (s.train.names[i].replace("/", "__") + ".png")
+            if not path.is_file():
+                tmp = path.with_suffix(".tmp.png")
+                cv2.imwrite(str(tmp), s.train.images[i][..., ::-1])
+                tmp.replace(path)
+            paths.append(path)
+    return paths
 
 
 def mean_bin_histogram(sources: list[Source], config: FusionConfig) -> np.ndarray:
