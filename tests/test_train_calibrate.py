@@ -56,3 +56,20 @@ def test_boundary_offset_matches_mask_size_and_predict_applies_it(network_and_fr
     b1 = np.asarray(calibrated.predict(frames[0].image).boundaries)
     expected = 1 / (1 + np.exp(-(np.log(b0 / (1 - b0)) + offset)))
     np.testing.assert_allclose(b1, expected, atol=1e-4)
+
+
+def test_fusion_calibration_uses_only_frames_the_network_never_trained_on(tmp_path):
+    """The likelihood fit reads each folder's tail after the training split the checkpoint records."""
+    from train.calibrate_fusion import held_out_frames
+
+    (tmp_path / "kitchen").mkdir()
+    frames = list(range(20))
+    meta = {
+        "training_data": [
+            {"kind": "synthetic", "source": "16", "train_frames": 5, "val_frames": 1},
+            {"kind": "7scenes", "source": str(tmp_path / "kitchen"), "train_frames": 18, "val_frames": 2},
+        ]
+    }
+    assert held_out_frames(frames, tmp_path / "kitchen" / ".." / "kitchen", meta) == ([18, 19], 18)
+    assert held_out_frames(frames, tmp_path / "corridor", meta) == (frames, 0)  # never trained on
+    assert held_out_frames(frames, tmp_path / "kitchen", {}) == (frames, 0)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -134,6 +135,12 @@ def _resolve_pretrained(args) -> tuple[str | None, str | None]:
     return args.pretrained, None
 
 
+def _lineage(meta: dict) -> dict:
+    """What a fine-tuned network keeps of the checkpoint it started from: its training record, nested."""
+    keys = ("command", "steps", "wall_time_s", "training_data", "train_config", "validation", "parent")
+    return {k: meta[k] for k in keys if k in meta}
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         return _main(argv)
@@ -178,6 +185,7 @@ def _main(argv: list[str] | None) -> int:
         run,
     )
 
+    parent = None
     try:
         if args.init_from is not None:  # fail fast, before reading data
             expected = {
@@ -186,7 +194,8 @@ def _main(argv: list[str] | None) -> int:
                 "bottleneck_features": args.bottleneck_features,
                 "decoder_features": list(args.decoder_features),
             }
-            variables = load_checkpoint(args.init_from, expected=expected).variables
+            parent = load_checkpoint(args.init_from, expected=expected)
+            variables = parent.variables
         # Weights come from --init-from when given; otherwise ImageNet (or nothing) for the encoder.
         pretrained, note = (None, None) if args.init_from is not None else _resolve_pretrained(args)
         t = time.time()
@@ -252,6 +261,9 @@ def _main(argv: list[str] | None) -> int:
             "canonical_focal": canonical_focal,
             "pretrained": Path(pretrained).name if pretrained else None,
             "init_from": str(args.init_from) if args.init_from else None,
+            # The run's own record (the model card is generated from it, never edited by hand).
+            "command": shlex.join(["python", "-m", "train", *(sys.argv[1:] if argv is None else argv)]),
+            "parent": _lineage(parent.metadata) if parent is not None else None,
             "training_data": [
                 {
                     "kind": s.spec.kind,

@@ -4,9 +4,12 @@ Fits a ``fusion_jax.FusionCalibration`` (prior temperature and uniform weight; p
 outlier weight and frame-dependence discount) by minimising the ground-truth NLL (-log p of the bin
 holding the GT depth) of the fused volume and of each input, on keyframes of
 
-- ``../shared/data/hololens/dvmvs_000`` (HoloLens 2, 373 frames; the network never saw it), and
-- ``../shared/data/7scenes/redkitchen_even500`` frames 450-499 (the network's held-out 10 %; its
-  training frames 0-449 are left out, because the network is overconfident-but-right there),
+- ``../shared/data/hololens/dvmvs_000`` and
+- ``../shared/data/7scenes/redkitchen_even500``,
+
+each restricted to the frames the network did not train on (``held_out_frames``: the tail after the
+training split recorded in the checkpoint; training frames are left out, because the network is
+overconfident-but-right there),
 
 never on TUM. A keyframe every ``--every`` frames is fused with the following ``--following`` frames.
 The per-frame SSD volumes and validity are computed once at ``--pixels`` random valid-GT pixels per
@@ -276,14 +279,30 @@ def fit_calibration(
     return _from_raw(raw, base), history
 
 
-def load_sources(args, config):
-    """(name, frames) of each calibration sequence (never TUM)."""
+def held_out_frames(frames, folder, metadata: dict):
+    """The frames of ``folder`` the network never trained on: those after its training split (the
+    checkpoint's ``training_data`` records each source's train/val counts), or all of them when the
+    network did not train on that folder. Returns (frames, the first frame index)."""
+    here = Path(folder).resolve()
+    for src in metadata.get("training_data", []):
+        if src.get("kind") != "synthetic" and Path(src["source"]).resolve() == here:
+            start = int(src["train_frames"])
+            return frames[start:], start
+    return frames, 0
+
+
+def load_sources(args, config, metadata: dict | None = None):
+    """(name, frames) of each calibration sequence (never TUM): the frames the network did not train on."""
+    metadata = metadata or {}
     sources = []
-    if args.hololens:
-        sources.append(("hololens/dvmvs_000", load_dvmvs(args.hololens, config=config).frames))
-    if args.sevenscenes:
-        frames = load_sevenscenes(args.sevenscenes, config=config).frames
-        sources.append(("7scenes/redkitchen frames 450-499", frames[450:]))
+    for folder, reader, label in (
+        (args.hololens, load_dvmvs, "hololens/dvmvs_000"),
+        (args.sevenscenes, load_sevenscenes, "7scenes/redkitchen"),
+    ):
+        if not folder:
+            continue
+        frames, start = held_out_frames(reader(folder, config=config).frames, folder, metadata)
+        sources.append((f"{label} frames {start}-{start + len(frames) - 1}", frames))
     for name, _ in sources:
         if "tum" in name.lower():
             raise DataError(f"{name}: TUM sequences are for evaluation only, never for calibration")
@@ -474,7 +493,7 @@ def main(argv=None) -> int:
         network = PriorNetwork(ckpt)
         config = fj.FusionConfig()
         network.check_config(config)
-        sources = load_sources(args, config)
+        sources = load_sources(args, config, ckpt.metadata)
     except (CheckpointError, DataError, OSError) as e:
         print(f"python -m train.calibrate_fusion: error: {e}", file=sys.stderr)
         return 2
