@@ -8,7 +8,7 @@ TUM_ROOT ?= data/tum
 FRAMES ?=
 ARGS ?=
 
-.PHONY: install test bench eval train reconstruct lint clean
+.PHONY: install test bench eval train reconstruct readme lint clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -30,6 +30,10 @@ eval: $(STAMP)
 train: $(STAMP)
 	$(BIN)/python -m train $(ARGS)
 
+# The README's results section, regenerated from results/*.json (written by eval, bench, model_card).
+readme: $(STAMP)
+	$(BIN)/python -m eval.readme
+
 reconstruct: $(STAMP)
 	$(BIN)/fusion-jax reconstruct $(ARGS)
 
@@ -37,4 +41,4 @@ lint: $(STAMP)
 	$(BIN)/ruff check fusion_jax train eval tests
 
 clean:
-	rm -rf $(VENV) results .pytest_cache
+	rm -rf $(VENV) results/*/ .pytest_cache

@@ -6,7 +6,9 @@ import argparse
 import dataclasses
 import math
 import os
+import platform
 import re
+import shlex
 import sys
 from pathlib import Path
 
@@ -15,6 +17,7 @@ from fusion_jax.data import (
     DEFAULT_EVAL_SEED,
     TUM_SEQUENCES,
     DataError,
+    atomic_file,
     load_tum,
     resolve_tum_sequence,
     write_synthetic_sequence,
@@ -146,7 +149,7 @@ def main(argv=None) -> int:
         return 2
     out = Path(args.out)
     try:
-        return _run(args, out)
+        return _run(args, out, argv)
     except KeyboardInterrupt:
         # Results are written into a temporary folder and renamed into place: nothing half-written.
         print(f"error: interrupted; {out}/{_safe_name(args)} unchanged", file=sys.stderr)
@@ -162,7 +165,20 @@ def _safe_name(args) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
 
 
-def _run(args, out_root: Path) -> int:
+def machine_record() -> dict[str, str | int]:
+    """The machine a result was measured on (recorded next to every number the README shows)."""
+    import jax
+
+    d = jax.devices()[0]
+    return {
+        "device": f"{d.platform}:{d.device_kind}",
+        "cpu_count": os.cpu_count() or 0,
+        "machine": platform.machine(),
+        "jax": jax.__version__,
+    }
+
+
+def _run(args, out_root: Path, argv=None) -> int:
     from .priors import make_prior_source
     from .report import markdown_tables, write_report
     from .run import evaluate_sequence
@@ -183,7 +199,12 @@ def _run(args, out_root: Path) -> int:
     result = evaluate_sequence(sequence.frames, prior_source, config, progress=not args.no_progress)
     result.lambda_normal = config.lambda_normal
     result.dropped = dict(sequence.dropped)
+    result.command = shlex.join(["python", "-m", "eval", *(sys.argv[1:] if argv is None else argv)])
+    result.machine = machine_record()
     out = write_report(result, name, config, out_root / _safe_name(args))
+    # The summary beside the folder (results/<name>.json) is what the README's tables are made from.
+    with atomic_file(out_root / f"{_safe_name(args)}.json") as tmp:
+        tmp.write_text((out / "metrics.json").read_text())
     print(markdown_tables(result, name))
     print(
         f"done: {len(result.keyframes)} keyframes from {result.frames} frames "

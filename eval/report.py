@@ -64,49 +64,59 @@ PAPER = {
 
 
 def markdown_tables(result: EvaluationResult, sequence: str) -> str:
-    """The paper's three tables for ``sequence``, with the paper's rows beside ours where it has them."""
+    """The paper's three tables for ``sequence`` and Table 4 (see ``tables_from_metrics``)."""
+    return tables_from_metrics(metrics_json(result, sequence), heading="#")
+
+
+def tables_from_metrics(m: dict, heading: str = "#") -> str:
+    """Tables 1-4 from a metrics.json dict (``metrics_json``), with the paper's rows beside ours where it
+    has them. The README's results are rendered by this same function (``eval.readme``)."""
+    sequence = m["sequence"]
     paper = PAPER.get(sequence, {})
     lines = [
-        f"# {sequence}: {len(result.keyframes)} keyframes, {result.frames} frames, "
-        f"wall time {result.wall_time_s:.1f} s",
+        f"{heading} {sequence}: {m['keyframes']} keyframes, {m['frames']} frames, "
+        f"wall time {m['wall_time_s']:.1f} s",
         "",
-        f"Prior: `{result.prior}`; normal-term weight lambda = {result.lambda_normal:g}; "
-        f"likelihood calibration: {result.calibration}. "
+        f"Prior: `{m['prior']}`; normal-term weight lambda = {m['lambda_normal']:g}; "
+        f"likelihood calibration: {m['calibration']}. "
         "Metrics are averaged over keyframes (pooled figures in metrics.json).",
         "",
     ]
-    unconverged = result.unconverged()
-    if unconverged:
-        rows = ", ".join(f"{k} {v}" for k, v in unconverged.items())
+    if m.get("unconverged"):
+        rows = ", ".join(f"{k} {v}" for k, v in m["unconverged"].items())
         lines += [f"Extractions that stopped at the step cap, unconverged (keyframes per row): {rows}.", ""]
-    failed = {f"{t}/{r}": m["failed"] for t in TITLES for r, m in result.table(t).items() if m["failed"]}
+    failed = {f"{t}/{r}": v["failed"] for t in TITLES for r, v in m[t].items() if v.get("failed")}
     if failed:
         rows = ", ".join(f"{k} {v}" for k, v in failed.items())
         lines += [f"Keyframes left out of the averages (no valid ground truth or a NaN metric): {rows}.", ""]
     for table in ("fusion", "regularisation", "warping"):
-        rows = result.table(table)
-        lines += [f"## {TITLES[table]}", ""]
+        lines += [f"{heading}# {TITLES[table]}", ""]
         head = "| System | L1-rel | L2-rel | RMSE | delta<1.25 | RMSE-log |"
         if paper:
             head += " paper L1-rel | paper L2-rel | paper RMSE |"
         lines += [head, "|" + "---|" * (head.count("|") - 1)]
-        for row, m in rows.items():
-            line = f"| {ROW_NAMES[table][row]} | {m['l1_rel']:.3f} | {m['l2_rel']:.3f} | {m['rmse']:.3f} "
-            line += f"| {m['delta1']:.3f} | {m['rmse_log']:.3f} |"
+        for row, v in m[table].items():
+            line = f"| {ROW_NAMES[table][row]} | {_f(v['l1_rel'])} | {_f(v['l2_rel'])} | {_f(v['rmse'])} "
+            line += f"| {_f(v['delta1'])} | {_f(v['rmse_log'])} |"
             if paper:
                 ref = paper.get((table, row))
-                line += " " + " | ".join(f"{v:.3f}" for v in ref) + " |" if ref else " - | - | - |"
+                line += " " + " | ".join(f"{x:.3f}" for x in ref) + " |" if ref else " - | - | - |"
             lines.append(line)
         lines.append("")
-    lines += probabilistic_table(result)
+    lines += probabilistic_table(m, heading)
     return "\n".join(lines)
 
 
-def probabilistic_table(result: EvaluationResult) -> list[str]:
+def _f(x) -> str:
+    """A metric to 3 decimals; a missing one (None in metrics.json, NaN here) as nan."""
+    return "nan" if x is None else f"{x:.3f}"
+
+
+def probabilistic_table(m: dict, heading: str = "#") -> list[str]:
     """Table 4: the GT likelihood, calibration and sparsification of every row (eval/probabilistic.py)."""
-    k = u_bins(result.keyframes[0]) if result.keyframes else 64
+    k = m.get("num_bins") or 64
     lines = [
-        "## Table 4: probabilistic scores",
+        f"{heading}# Table 4: probabilistic scores",
         "",
         f"NLL: -log p of the ground-truth bin (nats; uniform = log {k} = {np.log(k):.2f}), and as a density "
         "in 1/m (p / bin width) and under the KDE. ECE of the largest-bin confidence (15 bins). Coverage: "
@@ -117,14 +127,14 @@ def probabilistic_table(result: EvaluationResult) -> list[str]:
         "| System | NLL | NLL (1/m) | NLL KDE (1/m) | ECE | cov. 50 % | cov. 90 % | AUSE std | AUSE entropy |"
     )
     lines += ["", head, "|" + "---|" * (head.count("|") - 1)]
+    keys = ("nll", "nll_density", "nll_kde", "ece", "coverage50", "coverage90", "ause_l1_rel")
     for table in ("fusion", "regularisation", "warping"):
-        for row, m in result.table(table).items():
-            if "nll" not in m:
+        for row, v in m[table].items():
+            if "nll" not in v:
                 continue
             name = f"{TITLES[table].split(':')[0]}: {ROW_NAMES[table][row]}"
-            vals = [m.get(k, float("nan")) for k in ("nll", "nll_density", "nll_kde", "ece", "coverage50")]
-            vals += [m.get(k, float("nan")) for k in ("coverage90", "ause_l1_rel", "ause_l1_rel_entropy")]
-            lines.append(f"| {name} | " + " | ".join(f"{v:.3f}" for v in vals) + " |")
+            vals = [v.get(key) for key in (*keys, "ause_l1_rel_entropy")]
+            lines.append(f"| {name} | " + " | ".join(_f(x) for x in vals) + " |")
     lines.append("")
     return lines
 
@@ -138,6 +148,9 @@ def metrics_json(result: EvaluationResult, sequence: str) -> dict:
         lambda_normal=result.lambda_normal,
         calibration=result.calibration,
         sequence=sequence,
+        num_bins=u_bins(result.keyframes[0]) if result.keyframes else None,
+        command=result.command,
+        machine=result.machine,
         wall_time_s=result.wall_time_s,
         averaging="mean over keyframes of per-keyframe metrics; 'pooled' holds all valid pixels together",
         pooled={t: result.pooled(t) for t in ("fusion", "regularisation", "warping")},

@@ -88,6 +88,9 @@ class EvaluationResult:
     # policy's inlier test), warping (new keyframes from old volumes), extraction.
     stage_times_s: dict[str, float] = dataclasses.field(default_factory=dict)
     dropped: dict[str, int] = dataclasses.field(default_factory=dict)
+    # How the run was made, for the README's generated results (eval/readme.py).
+    command: str | None = None
+    machine: dict[str, str | int] = dataclasses.field(default_factory=dict)
 
     def unconverged(self) -> dict[str, int]:
         """Per table row "table/row", the number of keyframes whose extraction stopped unconverged."""

@@ -28,6 +28,7 @@ from fusion_jax.data import (
     DEFAULT_EVAL_SEED,
     DataError,
     Sequence,
+    atomic_file,
     boundaries_from_depth,
     load_dvmvs,
     load_scannet,
@@ -207,9 +208,8 @@ def write_photos(sources: list[Source], folder: Path) -> list[Path]:
         for i in range(0, len(s.train), PHOTO_STRIDE):
             path = folder / (s.train.names[i].replace("/", "__") + ".png")
             if not path.is_file():
-                tmp = path.with_suffix(".tmp.png")
-                cv2.imwrite(str(tmp), s.train.images[i][..., ::-1])
-                tmp.replace(path)
+                with atomic_file(path) as tmp:
+                    cv2.imwrite(str(tmp), s.train.images[i][..., ::-1])
             paths.append(path)
     return paths
 

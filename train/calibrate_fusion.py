@@ -43,7 +43,7 @@ import optax
 
 import fusion_jax as fj
 from fusion_jax._calibration import FIELDS
-from fusion_jax.data import DataError, load_dvmvs, load_sevenscenes
+from fusion_jax.data import DataError, atomic_file, load_dvmvs, load_sevenscenes
 from fusion_jax.network import CheckpointError, PriorNetwork, load_checkpoint, save_checkpoint
 
 POSITIVE = ("prior_temperature", "photometric_temperature", "frame_weight", "frame_discount", "warp_weight")
@@ -400,9 +400,8 @@ def _save_cache(path: Path, fit_parts, held_parts, held_index):
                 if f.name != "pixels" and getattr(s, f.name) is not None:
                     arrays[f"{tag}{i}_{f.name}"] = getattr(s, f.name)
     meta = json.dumps({"fit": len(fit_parts), "held": len(held_parts), "held_index": held_index})
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, meta=np.array(meta), **arrays)
-    tmp.replace(path)
+    with atomic_file(path) as tmp:
+        np.savez(tmp, meta=np.array(meta), **arrays)
 
 
 def _load_cache(path: Path):

@@ -6,7 +6,7 @@ footprint (no averaging across edges; see ``_io.py``), intrinsics scaled with ``
 Bad input raises ``DataError`` with a one-line message naming the file or value.
 """
 
-from ._atomic import atomic_dir
+from ._atomic import atomic_dir, atomic_file
 from ._download import TUM_SEQUENCES, TumSequence, resolve_tum_sequence
 from ._dvmvs import Fit, load_dvmvs, read_pose_lines
 from ._frame import DataError, Frame, Sequence
@@ -60,6 +60,7 @@ __all__ = [
     "TumSequence",
     "associate",
     "atomic_dir",
+    "atomic_file",
     "boundaries_from_depth",
     "calibration_at_size",
     "calibration_for",

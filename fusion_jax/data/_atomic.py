@@ -1,11 +1,11 @@
-"""``atomic_dir``: write a folder's contents into a temporary sibling, then rename it into place.
+"""``atomic_dir`` / ``atomic_file``: write a folder (a file) into a temporary sibling, then rename it.
 
 The one temp-then-rename of the project (evaluation results, synthetic sequences, downloads,
-reconstructions). A reader never sees a half-written folder: on success the finished folder replaces
-any old one in one rename; on failure (an exception, Ctrl-C) the temporary folder is removed. A process
-killed outright (SIGKILL) cannot clean up, so its temporary folder carries its pid in its name
-(``.<name>.tmp-<pid>-<random>``) and the next ``atomic_dir`` for the same parent removes the
-temporary folders of processes that no longer exist.
+reconstructions; checkpoints, caches and summaries with ``atomic_file``). A reader never sees a
+half-written folder: on success the finished folder replaces any old one in one rename; on failure (an
+exception, Ctrl-C) the temporary folder is removed. A process killed outright (SIGKILL) cannot clean
+up, so its temporary folder carries its pid in its name (``.<name>.tmp-<pid>-<random>``) and the next
+``atomic_dir`` for the same parent removes the temporary folders of processes that no longer exist.
 """
 
 from __future__ import annotations
@@ -75,3 +75,26 @@ def atomic_dir(out_dir: str | Path) -> Iterator[Path]:
         os.rename(tmp, out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` (same suffix, so writers that go by it still work); on a
+    clean exit it is renamed onto ``path`` in one step, on failure removed. Parents are created."""
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(prefix=f".{out.stem}.tmp-{os.getpid()}-", suffix=out.suffix, dir=out.parent)
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        yield tmp
+        tmp.chmod(0o644 & ~_umask())
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _umask() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
