@@ -8,6 +8,9 @@ Reads the run summaries in ``results/`` (committed; each names the command and m
   coverage near nominal);
 - ``bench*.json``: ``python -m eval.bench`` runs, one column each;
 - ``prior_comparison.json``: ``python -m train.model_card``'s before/after of the prior network;
+- ``calibration.json``: ``python -m train.calibrate_fusion --report``'s fit of the likelihood models;
+- ``reconstruction_*.json``: ``python -m eval.score_reconstruction --json``'s scores of a
+  ``fusion-jax reconstruct`` run against GT depth the command never read;
 
 and replaces the text between the two markers of README.md. ``--check`` exits 1 when the README
 differs from what the files give (the test suite runs it), so a hand edit cannot survive.
@@ -137,20 +140,75 @@ def prior_section(c: dict) -> list[str]:
     return lines + [""]
 
 
+def calibration_section(c: dict) -> list[str]:
+    """The likelihood models fitted by train.calibrate_fusion: held-out GT NLL of each, and the chosen one."""
+    lines = [
+        "### Likelihood calibration (`python -m train.calibrate_fusion`)",
+        "",
+        f"Fitted on {', '.join(c['sources'])} (never TUM): {c['keyframes']['fit']} keyframes fitted, "
+        f"{c['keyframes']['heldout']} held out, a keyframe every {c['every']} frames fused with the next "
+        f"{c['following']}; {c['steps']} Adam steps; {c['wall_time_s'] / 60:.1f} min. Held-out GT NLL per "
+        "bin, averaged over 1..F fused frames (uniform = log K):",
+        "",
+        "| model | fitted values | network | photometric | fused | fused L1-rel (held-out mapper runs) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, r in c["candidates"].items():
+        if not isinstance(r, dict) or "heldout_nll" not in r:
+            continue
+        values = ", ".join(f"{k} {v:.3g}" for k, v in r["values"].items())
+        nll = r["heldout_nll"]
+        l1 = r.get("heldout_l1_rel", {}).get("fused")
+        mark = "**" if name == c["model"] else ""
+        lines.append(
+            f"| {mark}{name}{mark}{' (stored)' if mark else ''} | {values} | {nll['network']:.3f} | "
+            f"{nll['photometric']:.3f} | {mark}{nll['fused']:.3f}{mark} | {_num(l1)} |"
+        )
+    return lines + [""]
+
+
+def reconstruction_section(name: str, r: dict) -> list[str]:
+    """A `fusion-jax reconstruct` run scored against GT depth: the maps, and the cloud's std filter."""
+    mean, t = r["mean_over_keyframes"], r["timings_s"]
+    lines = [
+        f"### Reconstruction: {r['reconstruction']['images']} (`{name}`)",
+        "",
+        f"Scored with `{r['command']}`. {r['frames']} frames, {r['keyframes']} keyframes; the command took "
+        f"{t['total']:.1f} s ("
+        + ", ".join(f"{k} {v:.1f} s" for k, v in t.items() if k != "total")
+        + f"); cloud.ply {r['ply_points']:,} points. Keyframe depth against the GT depth: L1-rel "
+        f"{mean['l1_rel']:.3f} (mean over keyframes; pooled {r['pooled']['l1_rel']:.3f}), delta<1.25 "
+        f"{mean['delta1']:.3f}, RMSE {mean['rmse']:.3f} m. The same maps scored only where std <= t:",
+        "",
+        "| t (m) | " + " | ".join(r["by_max_std"]) + " |",
+        "|---|" + "---|" * len(r["by_max_std"]),
+        "| pixels kept | " + " | ".join(f"{v['kept_fraction']:.0%}" for v in r["by_max_std"].values()) + " |",
+        "| L1-rel of those | " + " | ".join(f"{v['l1_rel']:.3f}" for v in r["by_max_std"].values()) + " |",
+        "",
+    ]
+    return lines
+
+
 def render(results: Path) -> str:
     """The generated block (markers included) from the JSON files in ``results``."""
     results = Path(results)
     lines = [BEGIN, ""]
-    special = {"prior_comparison.json"}
+    special = {"prior_comparison.json", "calibration.json"}
     evals = [
-        p for p in sorted(results.glob("*.json")) if p.name not in special and not p.name.startswith("bench")
+        p
+        for p in sorted(results.glob("*.json"))
+        if p.name not in special and not p.name.startswith(("bench", "reconstruction_"))
     ]
     # The embedded synthetic default first, then real sequences.
     evals.sort(key=lambda p: (p.stem != "synthetic", p.stem))
     for p in evals:
         lines += eval_section(json.loads(p.read_text()))
+    if (results / "calibration.json").is_file():
+        lines += calibration_section(json.loads((results / "calibration.json").read_text()))
     if (results / "prior_comparison.json").is_file():
         lines += prior_section(json.loads((results / "prior_comparison.json").read_text()))
+    for p in sorted(results.glob("reconstruction_*.json")):
+        lines += reconstruction_section(p.stem, json.loads(p.read_text()))
     runs = [(p.stem, json.loads(p.read_text())) for p in sorted(results.glob("bench*.json"))]
     if runs:
         lines += bench_section(runs)

@@ -10,14 +10,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from pathlib import Path
 
 import numpy as np
 
 import fusion_jax as fj
-from fusion_jax.data import DataError, load_dvmvs
+from fusion_jax.data import DataError, atomic_file, load_dvmvs
 
+from .cli import machine_record
 from .metrics import average_metrics, depth_metrics, error_sums, pooled_metrics
 
 
@@ -69,18 +71,29 @@ def score(out: Path, dvmvs: Path, max_stds: tuple[float, ...] = (0.1, 0.2, 0.3, 
     }
 
 
+def _settings(out: Path) -> dict:
+    return json.loads((out / "summary.json").read_text()).get("settings", {})
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m eval.score_reconstruction", description=__doc__.splitlines()[0]
     )
     p.add_argument("out", help="the output folder of fusion-jax reconstruct")
     p.add_argument("dvmvs", help="the DeepVideoMVS folder it was run on (for its GT depth)")
+    p.add_argument("--json", type=Path, default=None, help="also write the result here (results/*.json)")
     args = p.parse_args(argv)
     try:
         result = score(Path(args.out), Path(args.dvmvs))
     except (DataError, OSError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    result["command"] = shlex.join(["python", "-m", "eval.score_reconstruction", *(argv or sys.argv[1:])])
+    result["reconstruction"] = {"images": str(args.dvmvs), "settings": _settings(Path(args.out))}
+    result["machine"] = machine_record()
+    if args.json is not None:
+        with atomic_file(args.json) as tmp:
+            tmp.write_text(json.dumps(result, indent=1) + "\n")
     print(json.dumps(result, indent=2))
     return 0
 

@@ -118,6 +118,15 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
         assert img is not None and img.shape[0] > 200 and img.shape[1] > 400
         assert img.std() > 10  # not a blank canvas
     assert not list(out.glob(".*"))  # no temporaries left
+    # The summary beside the folder is what the README's results are generated from (eval.readme).
+    summary = json.loads((out / "tiny.json").read_text())
+    assert summary == metrics and summary["command"].startswith("python -m eval --path ")
+    assert summary["machine"]["cpu_count"] >= 1 and summary["num_bins"] == 64
+    from eval.readme import render
+
+    block = render(out)
+    assert "### tiny" in block and "#### Table 1: fusion" in block and "#### Table 4" in block
+    assert "- L1-rel: Fused" in block and "- NLL: Fused" in block
 
 
 def test_eval_cli_ctrl_c_leaves_results_unchanged(tiny_sequence, tmp_path):
