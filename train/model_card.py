@@ -110,9 +110,14 @@ def _lineage(meta: dict) -> list[str]:
     while node:
         steps, wall = node.get("steps", "?"), node.get("wall_time_s")
         wall_s = f", {wall / 60:.1f} min" if isinstance(wall, int | float) else ""
-        lines.append(
-            f"{'  ' * depth}- {steps} steps{wall_s}: `{node.get('command', '(command not recorded)')}`"
+        planned = node.get("train_config", {}).get("steps")
+        cut = (
+            f" (stopped at step {steps} of its {planned}-step schedule)"
+            if planned not in (None, steps)
+            else ""
         )
+        cmd = node.get("command", "(command not recorded)")
+        lines.append(f"{'  ' * depth}- {steps} steps{cut}{wall_s}: `{cmd}`")
         node, depth = node.get("parent"), depth + 1
     return lines
 
