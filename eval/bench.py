@@ -8,7 +8,9 @@ Medians of several runs after a warm-up (compilation excluded). Writes results/b
 3. depth extraction with the chosen solver (``StencilNewton``, an optimistix quasi-Newton solver with
    multigrid-preconditioned CG) to its tolerance, its cost, and how far it is from a 100x tighter solve;
    optimistix L-BFGS on the same volume for comparison
-4. the paper's 100-step gradient descent on the same volume, and its cost
+4. the paper's 100-step gradient descent on the same volume, and its cost; both again at the calibrated
+   settings ``make eval`` uses with the network (its lambda_normal, volumes fused with its likelihood
+   calibration), and an OpenCV homography sweep (cv2.warpPerspective per plane) as a second baseline
 5. the prior network's forward pass (shipped compact network; ResNet-50 with random weights)
 """
 
@@ -77,11 +79,67 @@ def opencv_plane_sweep(keyframe, reference, k: fj.Intrinsics, reference_from_key
     return out
 
 
+def opencv_homography_sweep(
+    keyframe, reference, k: fj.Intrinsics, reference_from_keyframe: np.ndarray, config
+):
+    """SSD_k(u) of every bin with one cv2.warpPerspective per depth plane (the fast way with cv2).
+
+    The keyframe's fronto-parallel plane z = d maps keyframe pixels to reference pixels by the plane
+    homography H_d = K (R + t n^T / d) K^-1, n = (0, 0, 1): X_r = R X + t = (R + t n^T / d) X for n^T X = d.
+    ``WARP_INVERSE_MAP`` makes dst(u) = src(H_d u), i.e. the reference sampled where the keyframe pixel
+    lands, as in our cost volume. The third row of H_d u is z_r / d (K's third row is (0, 0, 1)), affine
+    in u: when it is positive at the four corners the whole plane is in front of the reference camera.
+    Frames are undistorted (no lens model).
+    """
+
+    def norm(img):
+        return ((img - img.mean()) / max(img.std(), 1e-6)).astype(np.float32)
+
+    kf, ref = norm(keyframe), norm(reference)
+    h, w = kf.shape[:2]
+    kmat = np.asarray(k.matrix(), np.float64)
+    kinv = np.linalg.inv(kmat)
+    rot, t = reference_from_keyframe[:3, :3], reference_from_keyframe[:3, 3]
+    n = np.array([0.0, 0.0, 1.0])
+    ones = np.ones((h, w), np.float32)
+    corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], np.float64).T
+    out = np.empty((config.num_bins, h, w), np.float32)
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    for i, d in enumerate(np.asarray(fj.bin_depths(config), np.float64)):
+        hom = kmat @ (rot + np.outer(t, n) / d) @ kinv
+        warped = cv2.warpPerspective(ref, hom, (w, h), flags=flags, borderMode=cv2.BORDER_CONSTANT)
+        valid = cv2.warpPerspective(
+            ones, hom, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT
+        )
+        if not np.all(hom[2] @ corners > 1e-6 / d):  # part of the plane is behind the reference camera
+            v, u = np.mgrid[0:h, 0:w]
+            valid *= (hom[2, 0] * u + hom[2, 1] * v + hom[2, 2]) > 1e-6 / d
+        sq = ((warped - kf) ** 2).sum(-1) * valid
+        count = cv2.boxFilter(valid, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        out[i] = (
+            cv2.boxFilter(sq, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+            * 9
+            / np.maximum(count, 1)
+        )
+    return out
+
+
+def cost_volume_rel_diff(ours, valid, theirs) -> float:
+    """Max relative difference of two (H, W, K) cost volumes where the whole 3x3 patch is valid (border
+    handling differs); OpenCV interpolates with 5-bit fixed-point weights, hence a small difference."""
+    full = np.asarray(fj.box_sum_3x3(jnp.asarray(valid, jnp.float32))) == 9
+    diff = np.abs(np.asarray(ours) - theirs)[full] / np.maximum(np.abs(theirs[full]), 1.0)
+    return float(diff.max())
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m eval.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--out", default="results/bench.json")
     parser.add_argument("--no-network", action="store_true", help="skip the network forward timings")
+    parser.add_argument(
+        "--checkpoint", default=None, help="prior network checkpoint (default: the shipped one)"
+    )
     args = parser.parse_args(argv)
     config = fj.FusionConfig()
 
@@ -97,14 +155,17 @@ def main(argv=None) -> int:
         jnp.asarray(np.nan_to_num(kf.normals)),
         jnp.asarray(kf.boundaries),
     )
-    network = None
+    network = source = None
     if not args.no_network:
-        from fusion_jax.network import DEFAULT_CHECKPOINT, PriorNetwork
+        from fusion_jax.network import DEFAULT_CHECKPOINT
 
-        if DEFAULT_CHECKPOINT.exists():
-            network = PriorNetwork.from_checkpoint()
+        from .priors import NetworkPriorSource
+
+        if args.checkpoint is not None or DEFAULT_CHECKPOINT.exists():
+            source = NetworkPriorSource(config, args.checkpoint)
+            network = source.network
             prior = network.predict(kf.image, kf.intrinsics)
-            prior_name = f"shipped network ({network.metadata.get('backbone')})"
+            prior_name = f"{'shipped ' if args.checkpoint is None else ''}network ({source.name})"
     state = fj.init_keyframe(kf.image, kf.world_from_camera, prior, config)
     r = {
         "device": f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}",
@@ -122,15 +183,16 @@ def main(argv=None) -> int:
     r["opencv_plane_sweep_ms"] = median_ms(
         lambda: opencv_plane_sweep(kf.image, ref.image, k, rel, config), args.repeats
     )
-    # The two cost volumes agree where both are valid (a check that the baseline does the same work).
+    r["opencv_homography_sweep_ms"] = median_ms(
+        lambda: opencv_homography_sweep(kf.image, ref.image, k, rel, config), args.repeats
+    )
+    # The cost volumes agree where both are valid (a check that the baselines do the same work).
     pose_rk = fj.relative_pose(fj.as_pose(kf.world_from_camera), fj.as_pose(ref.world_from_camera))
     ours, valid = fj.photometric_cost_volume(kf.image, ref.image, k, pose_rk, config)
     theirs = np.moveaxis(opencv_plane_sweep(kf.image, ref.image, k, rel, config), 0, -1)
-    # Compared where the whole 3x3 patch is valid (border handling differs); cv2.remap interpolates
-    # with 5-bit fixed-point weights, hence a small relative difference.
-    full = np.asarray(fj.box_sum_3x3(jnp.asarray(valid, jnp.float32))) == 9
-    diff = np.abs(np.asarray(ours) - theirs)[full] / np.maximum(np.abs(theirs[full]), 1.0)
-    r["cost_volume_max_rel_diff_vs_opencv"] = float(diff.max())
+    r["cost_volume_max_rel_diff_vs_opencv"] = cost_volume_rel_diff(ours, valid, theirs)
+    theirs = np.moveaxis(opencv_homography_sweep(kf.image, ref.image, k, rel, config), 0, -1)
+    r["cost_volume_max_rel_diff_vs_homography"] = cost_volume_rel_diff(ours, valid, theirs)
 
     for f in frames[1:]:
         state = fj.add_frame(state, f.image, f.world_from_camera, k, config)
@@ -159,11 +221,33 @@ def main(argv=None) -> int:
     )
     r["extraction_l1_rel_to_tight_solve"] = float(jnp.mean(jnp.abs(newton.depth - tight.depth) / tight.depth))
     r["extraction_tight_cost"] = float(tight.cost)
-    if network is not None and "lambda_normal" in network.metadata:
-        # The weight ``make eval`` uses with the shipped network (calibrated, stored in the checkpoint).
-        lam = float(network.metadata["lambda_normal"])
+    if source is not None and source.lambda_normal is not None:
+        # What ``make eval`` runs with this network: its calibrated lambda (stored in the checkpoint) on
+        # volumes fused with its fitted likelihood calibration (when it has one), the same 3 frames.
+        lam = source.lambda_normal
+        cal_config = dataclasses.replace(config, lambda_normal=lam)
+        cal = source.calibration
+        cal_state = fj.init_keyframe(kf.image, kf.world_from_camera, prior, config, calibration=cal)
+        for f in frames[1:]:
+            cal_state = fj.add_frame(cal_state, f.image, f.world_from_camera, k, config, calibration=cal)
         r["extraction_calibrated_lambda"] = lam
-        measure("extraction_calibrated", "newton", dataclasses.replace(config, lambda_normal=lam))
+        r["calibrated_settings"] = (
+            f"lambda_normal = {lam:g}, likelihood calibration: {source.calibration_name}"
+        )
+
+        def measure_calibrated(key, solver):
+            def run():
+                return fj.extract(cal_state, k, cal_config, "normals", "argmax", solver)
+
+            result = run()
+            r[f"{key}_ms"] = median_ms(lambda: run().depth, args.repeats)
+            r[f"{key}_cost"] = float(result.cost)
+            r[f"{key}_steps"] = int(result.steps)
+            r[f"{key}_converged"] = bool(result.converged)
+
+        measure_calibrated("extraction_calibrated", "newton")
+        measure_calibrated("gd100_calibrated", "gd")
+        r["extraction_calibrated_vs_gd100"] = r["extraction_calibrated_ms"] / r["gd100_calibrated_ms"]
 
     if not args.no_network:
         from fusion_jax.network import DepthPriorNet
@@ -180,6 +264,7 @@ def main(argv=None) -> int:
         )
 
     r["photometric_speedup_vs_opencv"] = r["opencv_plane_sweep_ms"] / r["photometric_update_ms"]
+    r["photometric_vs_homography_sweep"] = r["photometric_update_ms"] / r["opencv_homography_sweep_ms"]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(r, indent=1) + "\n")
