@@ -121,9 +121,13 @@ def photometric_logits(
 
     T is ``config.photometric_temperature`` unless ``temperature`` (e.g. a traced, fitted value) is given."""
     logits = -ssd / (config.photometric_temperature if temperature is None else temperature)
-    count = jnp.sum(valid, axis=-1, keepdims=True)
-    log_mean = jax.nn.logsumexp(jnp.where(valid, logits, _NEG), axis=-1, keepdims=True) - jnp.log(
-        jnp.maximum(count, 1)
+    # The count as a float sum and the logsumexp written out (the same values): XLA:CPU otherwise turns
+    # the int count and logsumexp's own max into separate (H, W, K) passes (~7% of add_frame).
+    count = jnp.sum(valid.astype(logits.dtype), axis=-1, keepdims=True)
+    masked = jnp.where(valid, logits, _NEG)
+    m = jax.lax.stop_gradient(jnp.max(masked, axis=-1, keepdims=True))
+    log_mean = (
+        m + jnp.log(jnp.sum(jnp.exp(masked - m), axis=-1, keepdims=True)) - jnp.log(jnp.maximum(count, 1.0))
     )
     logits = jnp.where(valid, logits, log_mean)
     return jnp.where(count > 0, logits, 0.0)
