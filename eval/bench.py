@@ -21,6 +21,8 @@ import dataclasses
 import json
 import os
 import platform
+import shlex
+import sys
 import time
 from pathlib import Path
 
@@ -168,6 +170,7 @@ def main(argv=None) -> int:
             prior_name = f"{'shipped ' if args.checkpoint is None else ''}network ({source.name})"
     state = fj.init_keyframe(kf.image, kf.world_from_camera, prior, config)
     r = {
+        "command": shlex.join(["python", "-m", "eval.bench", *(sys.argv[1:] if argv is None else argv)]),
         "device": f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}",
         "cpu_count": os.cpu_count(),
         "machine": platform.machine(),
