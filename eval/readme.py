@@ -167,6 +167,18 @@ def calibration_section(c: dict) -> list[str]:
     return lines + [""]
 
 
+def warp_section(w: dict) -> list[str]:
+    """The warp weight gamma fitted by ``train.calibrate_fusion --warp-only`` on keyframe pairs."""
+    nll = {k: w[k]["fused"] for k in ("heldout_nll_without_warping", "heldout_nll_warp_weight_1")}
+    return [
+        f"Warp weight (`--warp-only`, {w['keyframe_pairs']['fit']} keyframe pairs fitted, "
+        f"{w['keyframe_pairs']['heldout']} held out): gamma = {w['warp_weight']:.3f}; held-out fused NLL "
+        f"{w['heldout_nll_fitted']['fused']:.3f}, against {nll['heldout_nll_without_warping']:.3f} without "
+        f"warping and {nll['heldout_nll_warp_weight_1']:.3f} at gamma = 1.",
+        "",
+    ]
+
+
 def reconstruction_section(name: str, r: dict) -> list[str]:
     """A `fusion-jax reconstruct` run scored against GT depth: the maps, and the cloud's std filter."""
     mean, t = r["mean_over_keyframes"], r["timings_s"]
@@ -193,7 +205,7 @@ def render(results: Path) -> str:
     """The generated block (markers included) from the JSON files in ``results``."""
     results = Path(results)
     lines = [BEGIN, ""]
-    special = {"prior_comparison.json", "calibration.json"}
+    special = {"prior_comparison.json", "calibration.json", "calibration_warp.json"}
     evals = [
         p
         for p in sorted(results.glob("*.json"))
@@ -205,6 +217,8 @@ def render(results: Path) -> str:
         lines += eval_section(json.loads(p.read_text()))
     if (results / "calibration.json").is_file():
         lines += calibration_section(json.loads((results / "calibration.json").read_text()))
+    if (results / "calibration_warp.json").is_file():
+        lines += warp_section(json.loads((results / "calibration_warp.json").read_text()))
     if (results / "prior_comparison.json").is_file():
         lines += prior_section(json.loads((results / "prior_comparison.json").read_text()))
     for p in sorted(results.glob("reconstruction_*.json")):
