@@ -45,6 +45,14 @@ def median_ms(fn, repeats: int) -> float:
     return float(np.median(times) * 1e3)
 
 
+def _ssd_3x3(warped, kf, valid):
+    """The 3x3 SSD of the valid pixels, scaled to 9 samples (as ``fj.photometric_cost_volume``)."""
+    sq = ((warped - kf) ** 2).sum(-1) * valid
+    count = cv2.boxFilter(valid, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    box = cv2.boxFilter(sq, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    return box * 9 / np.maximum(count, 1)
+
+
 def opencv_plane_sweep(keyframe, reference, k: fj.Intrinsics, reference_from_keyframe: np.ndarray, config):
     """SSD_k(u) of every bin, remapping the reference once per depth plane (what one writes with cv2)."""
 
@@ -71,13 +79,7 @@ def opencv_plane_sweep(keyframe, reference, k: fj.Intrinsics, reference_from_key
         warped = cv2.remap(ref, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         valid = cv2.remap(ones, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         valid *= p[..., 2] > 1e-6
-        sq = ((warped - kf) ** 2).sum(-1) * valid
-        count = cv2.boxFilter(valid, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        out[i] = (
-            cv2.boxFilter(sq, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-            * 9
-            / np.maximum(count, 1)
-        )
+        out[i] = _ssd_3x3(warped, kf, valid)
     return out
 
 
@@ -116,13 +118,7 @@ def opencv_homography_sweep(
         if not np.all(hom[2] @ corners > 1e-6 / d):  # part of the plane is behind the reference camera
             v, u = np.mgrid[0:h, 0:w]
             valid *= (hom[2, 0] * u + hom[2, 1] * v + hom[2, 2]) > 1e-6 / d
-        sq = ((warped - kf) ** 2).sum(-1) * valid
-        count = cv2.boxFilter(valid, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        out[i] = (
-            cv2.boxFilter(sq, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-            * 9
-            / np.maximum(count, 1)
-        )
+        out[i] = _ssd_3x3(warped, kf, valid)
     return out
 
 

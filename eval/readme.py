@@ -120,24 +120,32 @@ def bench_section(runs: list[tuple[str, dict]]) -> list[str]:
     return lines + [""]
 
 
-def prior_section(c: dict) -> list[str]:
-    cols = ("l1_rel", "l1_rel_argmax", "l2_rel", "rmse", "nll", "scale")
+PRIOR_COLUMNS = ("l1_rel", "l1_rel_argmax", "l2_rel", "rmse", "nll", "scale")
+
+
+def prior_table(c: dict) -> list[str]:
+    """The before/after table of ``train.model_card``'s comparison JSON (the README and the card)."""
     lines = [
-        "### The prior network alone, before and after (`python -m train.model_card`)",
-        "",
         f"Before: `{c['networks']['before']}`; after: `{c['networks']['after']}`. Expected depth of the "
         "prior (argmax too), NLL per bin of the GT, and the median gt / prediction scale.",
         "",
-        "| set | network | frames | " + " | ".join(cols) + " |",
-        "|---|---|---|" + "---|" * len(cols),
+        "| set | network | frames | " + " | ".join(PRIOR_COLUMNS) + " |",
+        "|---|---|---|" + "---|" * len(PRIOR_COLUMNS),
     ]
     for name, rows in c["sets"].items():
         for k in ("before", "after"):
             r = rows[k]
-            lines.append(
-                f"| {name} | {k} | {r['frames']} | " + " | ".join(f"{r[x]:.3f}" for x in cols) + " |"
-            )
+            vals = " | ".join(f"{r[x]:.3f}" for x in PRIOR_COLUMNS)
+            lines.append(f"| {name} | {k} | {r['frames']} | {vals} |")
     return lines + [""]
+
+
+def prior_section(c: dict) -> list[str]:
+    return [
+        "### The prior network alone, before and after (`python -m train.model_card`)",
+        "",
+        *prior_table(c),
+    ]
 
 
 def calibration_section(c: dict) -> list[str]:

@@ -22,13 +22,14 @@ from pathlib import Path
 import numpy as np
 
 import fusion_jax as fj
+from eval.readme import PRIOR_COLUMNS, prior_table
 from fusion_jax.data import DataError, load_dvmvs, load_sevenscenes, load_tum
 from fusion_jax.network import CheckpointError, PriorNetwork
 
 from .calibrate_fusion import held_out_frames
 
 CARD = Path(__file__).resolve().parents[1] / "fusion_jax" / "network" / "MODEL_CARD.md"
-COLUMNS = ("l1_rel", "l1_rel_argmax", "l2_rel", "rmse", "nll", "scale")
+COLUMNS = PRIOR_COLUMNS
 TUM_STRIDE = 10  # every 10th fr1/rpy frame: 18 images of the 180
 
 
@@ -183,17 +184,8 @@ def render_card(meta: dict, comparison: dict) -> str:
         "canonical convention): " + ", ".join(f"{k} {_fmt(v)}" for k, v in val.items() if k != "step"),
         "",
         "## Before / after (the prior alone, no fusion)",
-        f"Before: `{comparison['networks']['before']}`; after: `{comparison['networks']['after']}`.",
-        "",
-        "| set | network | frames | " + " | ".join(COLUMNS) + " |",
-        "|---|---|---|" + "---|" * len(COLUMNS),
+        *prior_table(comparison),
     ]
-    for name, rows in comparison["sets"].items():
-        for k in ("before", "after"):
-            r = rows[k]
-            lines.append(
-                f"| {name} | {k} | {r['frames']} | " + " | ".join(_fmt(r[c]) for c in COLUMNS) + " |"
-            )
     lines += [
         "",
         "## Calibration (stored in the metadata)",
