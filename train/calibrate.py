@@ -9,7 +9,8 @@ Two numbers the fusion needs and the training losses do not give:
    rank-preserving recalibration). ``PriorNetwork.predict`` adds it.
 2. ``lambda_normal``: the paper's lambda = 1e7 is for SharpNet's normals; how much the normal term can be
    trusted depends on the normals' error. lambda is chosen from a grid by the L1-rel of fused volumes
-   (prior x 5 reference frames) on a held-out synthetic scene (seed ``TUNING_SEED``: neither a training
+   (prior x 5 reference frames, with the checkpoint's fitted likelihood calibration if it has one) on a
+   held-out synthetic scene (seed ``TUNING_SEED``: neither a training
    seed nor the evaluation default). The evaluation uses it for the "Normals + Occlusions" rows.
 
 Both are written into the checkpoint's metadata (atomically, same file or --out).
@@ -27,6 +28,7 @@ import jax
 import numpy as np
 
 import fusion_jax as fj
+from fusion_jax._calibration import FIELDS
 from fusion_jax.data import (
     DEFAULT_EVAL_SEED,
     DataError,
@@ -54,18 +56,22 @@ def boundary_offset(network: PriorNetwork, frames) -> tuple[float, float]:
     return float(np.log(0.4 / 0.6) - cut), fraction
 
 
-def tune_lambda(network: PriorNetwork, frames, config: fj.FusionConfig) -> dict[float, float]:
-    """Mean L1-rel of the fused normals-regularised depth for each lambda (0: no regulariser)."""
+def tune_lambda(
+    network: PriorNetwork, frames, config: fj.FusionConfig, calibration: fj.FusionCalibration | None = None
+) -> dict[float, float]:
+    """Mean L1-rel of the fused normals-regularised depth for each lambda (0: no regulariser), on volumes
+    fused with ``calibration`` (the likelihood model ``make eval`` uses; None: the paper's)."""
     from eval.metrics import depth_metrics
 
     scores: dict[float, list[float]] = {lam: [] for lam in LAMBDA_GRID}
     for start in range(0, len(frames) - 5, 6):
         kf = frames[start]
-        state = fj.init_keyframe(
-            kf.image, kf.world_from_camera, network.predict(kf.image, kf.intrinsics), config
-        )
+        prior = network.predict(kf.image, kf.intrinsics)
+        state = fj.init_keyframe(kf.image, kf.world_from_camera, prior, config, calibration=calibration)
         for f in frames[start + 1 : start + 6]:
-            state = fj.add_frame(state, f.image, f.world_from_camera, kf.intrinsics, config)
+            state = fj.add_frame(
+                state, f.image, f.world_from_camera, kf.intrinsics, config, calibration=calibration
+            )
         for lam in LAMBDA_GRID:
             cfg = dataclasses.replace(config, lambda_normal=lam)
             reg, solver = ("normals", "newton") if lam > 0 else ("none", "none")
@@ -104,7 +110,13 @@ def main(argv=None) -> int:
     offset, fraction = boundary_offset(network, train_frames)
     meta = dict(ckpt.metadata, boundary_logit_offset=offset)
     network = PriorNetwork(dataclasses.replace(ckpt, metadata=meta))
-    scores = tune_lambda(network, tuning_frames, config)
+    # On the volumes `make eval` fuses: with the fitted likelihood calibration when the checkpoint has one
+    # (run train.calibrate_fusion first, then this again), else the paper's model.
+    fitted = meta.get("fusion_calibration")
+    calibration = (
+        fj.FusionCalibration.from_dict({k: v for k, v in fitted.items() if k in FIELDS}) if fitted else None
+    )
+    scores = tune_lambda(network, tuning_frames, config, calibration)
     best = min(scores, key=scores.get)
     meta["lambda_normal"] = best
     meta["calibration"] = {
@@ -112,6 +124,7 @@ def main(argv=None) -> int:
         "boundary_frames": len(train_frames),
         "lambda_grid_l1_rel": {str(k): v for k, v in scores.items()},
         "tuning_scene": f"synthetic seed {TUNING_SEED}, {len(tuning_frames)} frames",
+        "volumes": "fused with the fitted calibration" if calibration else "fused with the paper's model",
     }
     out = save_checkpoint(args.out or args.checkpoint, jax.tree.map(np.asarray, ckpt.variables), meta)
     print(
