@@ -1,9 +1,9 @@
 """The single-file checkpoint: round trip, clear errors, and PriorNetwork predictions."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
+from _networks import random_variables
 
 from fusion_jax import FusionConfig, Prior
 from fusion_jax.network import (
@@ -15,8 +15,10 @@ from fusion_jax.network import (
     save_checkpoint,
 )
 
+# The tiny backbone: these tests are about the file (round trip, errors, predictions), not a backbone;
+# the shipped EfficientNet-Lite0 checkpoint is loaded below and predicts in test_reconstruct / test_eval.
 ARCH = {
-    "backbone": "efficientnet_lite0",
+    "backbone": "tiny",
     "num_bins": 16,
     "bottleneck_features": 16,
     "decoder_features": [8, 8, 8],
@@ -25,11 +27,8 @@ ARCH = {
 
 @pytest.fixture(scope="module")
 def tiny():
-    model = DepthPriorNet(
-        backbone="efficientnet_lite0", num_bins=16, bottleneck_features=16, decoder_features=(8, 8, 8)
-    )
-    v = jax.jit(model.init)(jax.random.PRNGKey(0), jnp.zeros((1, 48, 64, 3)))
-    v = jax.tree.map(np.asarray, {"params": v["params"], "batch_stats": v["batch_stats"]})
+    model = DepthPriorNet(backbone="tiny", num_bins=16, bottleneck_features=16, decoder_features=(8, 8, 8))
+    v = random_variables(model, (1, 48, 64, 3))  # no compiled model.init: see _networks.py
     hist = np.linspace(1.0, 2.0, 16)
     meta = ARCH | {
         "min_depth": 0.1,
@@ -48,7 +47,7 @@ def test_round_trip(tiny, tmp_path):
     path = save_checkpoint(tmp_path / "c.msgpack", v, meta)
     assert [p.name for p in tmp_path.iterdir()] == ["c.msgpack"]  # no temp file left behind
     ck = load_checkpoint(path)
-    assert ck.metadata["backbone"] == "efficientnet_lite0" and ck.metadata["steps"] == 3
+    assert ck.metadata["backbone"] == "tiny" and ck.metadata["steps"] == 3
     assert ck.metadata["decoder_features"] == (8, 8, 8)
     a = jax.tree_util.tree_leaves_with_path(v)
     b = dict(jax.tree_util.tree_leaves_with_path(ck.variables))
@@ -77,8 +76,8 @@ def test_missing_and_truncated(tiny, tmp_path):
 def test_other_architecture(tiny, tmp_path):
     _, v, meta = tiny
     path = save_checkpoint(tmp_path / "c.msgpack", v, meta | {"backbone": "resnet18"})
-    with pytest.raises(CheckpointError, match="backbone resnet18 in file, efficientnet_lite0 expected"):
-        load_checkpoint(path, expected={"backbone": "efficientnet_lite0"})
+    with pytest.raises(CheckpointError, match="backbone resnet18 in file, tiny expected"):
+        load_checkpoint(path, expected={"backbone": "tiny"})
     # Without an expectation the recorded architecture is checked against the parameters themselves.
     with pytest.raises(CheckpointError, match="in file is not in the resnet18 model|missing from file"):
         load_checkpoint(path)

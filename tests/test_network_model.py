@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _networks import random_variables
 
 from fusion_jax import Intrinsics
 from fusion_jax.data import normals_from_depth
@@ -53,7 +54,7 @@ def test_forward_outputs_are_valid_and_image_normalised_inside():
         backbone="efficientnet_lite0", num_bins=16, bottleneck_features=16, decoder_features=(8, 8, 8)
     )
     x = jax.random.uniform(jax.random.PRNGKey(1), (1, 48, 64, 3))
-    v = jax.jit(model.init)(jax.random.PRNGKey(0), x)
+    v = random_variables(model, x.shape)  # no compiled model.init (threefry compiles slowly): _networks.py
     out = jax.jit(model.apply)(v, x)
     assert out["logits"].shape == (1, 48, 64, 16)
     np.testing.assert_allclose(np.linalg.norm(np.asarray(out["normals"]), axis=-1), 1.0, atol=1e-4)

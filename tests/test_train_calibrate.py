@@ -2,10 +2,9 @@
 
 import dataclasses
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
+from _networks import random_variables
 
 from fusion_jax import FusionConfig
 from fusion_jax.data import load_tum, write_synthetic_sequence
@@ -17,8 +16,7 @@ from train.calibrate import boundary_offset
 def network_and_frames(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("calib")
     model = DepthPriorNet(backbone="tiny", num_bins=16, bottleneck_features=16, decoder_features=(8, 8, 8))
-    v = jax.jit(model.init)(jax.random.PRNGKey(0), jnp.zeros((1, 48, 64, 3)))
-    v = jax.tree.map(np.asarray, {"params": v["params"], "batch_stats": v["batch_stats"]})
+    v = random_variables(model, (1, 48, 64, 3))  # no compiled model.init: see _networks.py
     meta = {
         "backbone": "tiny",
         "num_bins": 16,

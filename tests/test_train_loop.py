@@ -10,12 +10,13 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from _networks import random_variables
 
 from fusion_jax import FusionConfig
 from fusion_jax.network import PriorNetwork, load_checkpoint, save_checkpoint
 from train._cli import main
 from train._data import SourceSpec, load_source
-from train._loop import TrainConfig, Trainer, TrainError, init_variables, make_model, run
+from train._loop import TrainConfig, Trainer, TrainError, make_model, run
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = FusionConfig(num_bins=16, width=32, height=24)
@@ -38,7 +39,9 @@ def setup(tmp_path_factory):
     sources = [load_source(SourceSpec("synthetic", "2", 1.0), CFG, synthetic_dir=d, synthetic_frames=5)]
     model = make_model("tiny", 16, 8, (8, 8, 8))
     tc = TrainConfig(steps=6, batch_size=2, lr=1e-2, warmup_steps=2, ckpt_every=2, val_every=100, log_every=1)
-    trainer = Trainer(model, CFG, tc, init_variables(model, CFG, 0, None))
+    # Not init_variables (its compiled model.init takes ~20 s here, see _networks.py): the CLI tests
+    # below run it in their subprocesses.
+    trainer = Trainer(model, CFG, tc, random_variables(model, (1, CFG.height, CFG.width, 3)))
     return trainer, sources
 
 
