@@ -6,6 +6,10 @@ gradients need a well-posed optimum: each ray is a discretised Gaussian in depth
 where the bins are closer than the KDE bandwidth) that its KDE is unimodal, so a small change of the
 volume moves the optimum smoothly. Solver tolerances are tightened so that the finite differences
 measure the optimum, not the stopping rule.
+
+The matrix of cases is compile-bound, so the images are tiny (8x6) with 24 bins over 0.3-1.5 m (bins
+~6 cm apart at 0.65 m, closer than the KDE bandwidth of 10 cm, as with the default 64 bins over
+0.1-12 m at this depth).
 """
 
 from __future__ import annotations
@@ -22,17 +26,21 @@ from fusion_jax._extraction import Regulariser, Solver
 
 SOLVERS = typing.get_args(Solver)
 REGULARISERS = typing.get_args(Regulariser)
-H, W = 12, 16
+H, W = 6, 8
 CFG = fj.FusionConfig(
     width=W,
     height=H,
+    num_bins=24,
+    min_depth=0.3,
+    max_depth=1.5,
     solver_rtol=1e-7,
     solver_atol=1e-7,
     solver_max_steps=300,
     lambda_normal=1e3,
     lambda_tv=1e-2,
 )
-K = fj.Intrinsics(14.0, 14.0, 7.5, 5.5)
+F = 7.0
+K = fj.Intrinsics(F, F, (W - 1) / 2, (H - 1) / 2)
 _RNG = np.random.default_rng(0)
 PATTERN = jnp.asarray(_RNG.uniform(-1, 1, (H, W)).astype(np.float32))
 WEIGHTS = jnp.asarray(_RNG.uniform(0, 1, (H, W)).astype(np.float32))
@@ -97,11 +105,11 @@ def _scene():
     """A textured keyframe and a reference frame to its side, both of a fronto-parallel plane at 0.6 m."""
     rng = np.random.default_rng(1)
     tex = jax.image.resize(
-        jnp.asarray(rng.uniform(size=(6, 8, 3)).astype(np.float32)), (H, W + 4, 3), "cubic"
+        jnp.asarray(rng.uniform(size=(4, 6, 3)).astype(np.float32)), (H, W + 4, 3), "cubic"
     )
-    keyframe, reference = tex[:, 2 : W + 2], tex[:, 1 : W + 1]  # 1 px shift: fx * 0.05 / 0.6 ~ 1.2 px
+    keyframe, reference = tex[:, 2 : W + 2], tex[:, 1 : W + 1]  # 1 px shift
     pose = np.eye(4)
-    pose[0, 3] = 0.6 / 14.0  # exactly 1 px at 0.6 m
+    pose[0, 3] = 0.6 / F  # exactly 1 px at 0.6 m
     return keyframe, reference, pose
 
 
@@ -132,9 +140,11 @@ def test_grad_wrt_network_parameters_through_extract():
     random direction, through the prior, the fusion and the default extraction."""
     from fusion_jax.network import DepthPriorNet
 
-    model = DepthPriorNet(backbone="tiny", num_bins=64, bottleneck_features=8, decoder_features=(8, 8, 8))
+    model = DepthPriorNet(
+        backbone="tiny", num_bins=CFG.num_bins, bottleneck_features=8, decoder_features=(8, 8, 8)
+    )
     image = jnp.asarray(np.random.default_rng(2).uniform(size=(1, H, W, 3)).astype(np.float32))
-    variables = model.init(jax.random.key(0), image, train=False)
+    variables = jax.jit(lambda x: model.init(jax.random.key(0), x, train=False))(image)  # one compile
     rng = np.random.default_rng(3)
     direction = jax.tree.map(lambda x: jnp.asarray(rng.normal(size=x.shape), x.dtype), variables["params"])
     base = volume_logits(0.0)
@@ -164,17 +174,21 @@ def fused_state():
 @pytest.mark.parametrize("solver", SOLVERS)
 def test_extract_eager_jit_and_vmap_agree(fused_state, solver, regulariser):
     """The same extraction eagerly, inside an outer jax.jit whose only inputs are closed-over constants
-    (the case where a per-argument "am I traced?" test picked the wrong compilation), and under vmap."""
+    (the case where a per-argument "am I traced?" test picked the wrong compilation), and under vmap
+    (under that same outer jit: one compilation for both)."""
     eager = np.asarray(fj.extract(fused_state, K, CFG, regulariser, "argmax", solver).depth)
-    jitted = jax.jit(lambda: fj.extract(fused_state, K, CFG, regulariser, "argmax", solver).depth)()
     probs = jnp.stack([fused_state.probabilities] * 2)
-    batched = jax.jit(
-        jax.vmap(
+
+    def outer():
+        closed_over = fj.extract(fused_state, K, CFG, regulariser, "argmax", solver).depth
+        batched = jax.vmap(
             lambda p: (
                 fj.extract_depth(p, NORMALS, BOUNDARIES, K, CFG, regulariser=regulariser, solver=solver).depth
             )
-        )
-    )(probs)
+        )(probs)
+        return closed_over, batched
+
+    jitted, batched = jax.jit(outer)()
     assert eager.shape == (H, W) and np.all(np.isfinite(eager))
     for got in (jitted, batched[0], batched[1]):
         np.testing.assert_allclose(np.asarray(got), eager, rtol=2e-3, atol=2e-3)

@@ -184,9 +184,13 @@ def test_extraction_cost_gradient_matches_finite_differences():
     def cost(x):
         return fj.extract_depth(jax.nn.softmax(x, -1), normals, jnp.zeros((9, 12)), k, cfg).cost
 
-    grad = jax.grad(cost)(logits)
+    # One compiled value_and_grad for the gradient and every difference quotient (extract_depth itself
+    # is not jitted: called eagerly, each call would trace and compile its solve anew).
+    value_and_grad = jax.jit(jax.value_and_grad(cost))
+    grad = value_and_grad(logits)[1]
     for i in [(4, 6, 3), (2, 9, 17), (7, 1, 30)]:
         # float32 costs near 270 resolve differences of ~3e-5: the difference quotient is good to ~1e-3.
-        fd = (float(cost(logits.at[i].add(3e-2))) - float(cost(logits.at[i].add(-3e-2)))) / 6e-2
+        plus, minus = (float(value_and_grad(logits.at[i].add(h))[0]) for h in (3e-2, -3e-2))
+        fd = (plus - minus) / 6e-2
         assert abs(fd) > 5e-3
         np.testing.assert_allclose(float(grad[i]), fd, rtol=0.05, atol=1.5e-3)
