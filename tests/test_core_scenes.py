@@ -11,6 +11,9 @@ from _scenes import Plane, intrinsics_for, look_pose, small_config
 
 import fusion_jax as fj
 
+# One worker for the whole module: its fixtures and compiled extractions are shared (pyproject addopts).
+pytestmark = pytest.mark.xdist_group("core_scenes")
+
 POSES = [look_pose([0, 0, 0]), look_pose([0.12, 0.0, 0.0]), look_pose([-0.06, 0.09, 0.03], (1.5, 2.0, 0.0))]
 
 

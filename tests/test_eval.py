@@ -127,8 +127,10 @@ def test_eval_cli_ctrl_c_leaves_results_unchanged(tiny_sequence, tmp_path):
     out = tmp_path / "results"
     (out / "tiny").mkdir(parents=True)
     (out / "tiny" / "metrics.json").write_text("old\n")
+    # The uniform prior: the interruption does not depend on it, and the network's compilation (during
+    # which the interrupt waits) is the end-to-end test's.
     proc = subprocess.Popen(
-        [sys.executable, "-m", "eval", "--path", str(tiny_sequence), "--out", str(out)],
+        [sys.executable, "-m", "eval", "--path", str(tiny_sequence), "--out", str(out), "--prior", "uniform"],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -171,8 +173,10 @@ def _one_line_error(r, *needles):
         (["--time-offset", "inf"], ["--time-offset must be a finite number of seconds, got 'inf'"]),
     ],
 )
-def test_eval_cli_bad_input(args, needles, tmp_path, capsys):
+def test_eval_cli_bad_input(args, needles, tmp_path, capsys, tiny_sequence):
     out = tmp_path / "results"
+    if "--checkpoint" in args:  # read after the sequence: the small one, not the 40-frame default
+        args = [*args, "--path", str(tiny_sequence)]
     with pytest.raises(SystemExit) as e:
         raise SystemExit(main([*args, "--out", str(out), "--no-progress", "--no-download"]))
     assert e.value.code == 2
