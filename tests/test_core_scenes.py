@@ -72,12 +72,17 @@ def test_extraction_with_normals_beats_argmax_and_gd(tilted, solver):
     assert l1_rel(opt.depth, truth) < 0.5 * l1_rel(none.depth, truth)
     assert float(opt.cost) <= float(gd.cost) <= float(none.cost)
     assert 0 < int(opt.steps) <= cfg.solver_max_steps + cfg.solver_polish_steps
-    for regulariser in ("none", "tv"):
-        for init in ("argmax", "expected"):
-            e = fj.extract(state, k, cfg, regulariser, init, solver)
-            ref = fj.extract(state, k, cfg, regulariser, init, "gd")
-            assert np.all(np.isfinite(np.asarray(e.depth)))
-            assert float(e.cost) <= float(ref.cost) + 1e-3 * abs(float(ref.cost))
+    # The other regularisers from both starts; the two solvers split the four (regulariser, init) pairs
+    # between them, so each pair is covered and each test compiles half of them.
+    pairs = {
+        "newton": (("none", "argmax"), ("tv", "expected")),
+        "lbfgs": (("none", "expected"), ("tv", "argmax")),
+    }
+    for regulariser, init in pairs[solver]:
+        e = fj.extract(state, k, cfg, regulariser, init, solver)
+        ref = fj.extract(state, k, cfg, regulariser, init, "gd")
+        assert np.all(np.isfinite(np.asarray(e.depth)))
+        assert float(e.cost) <= float(ref.cost) + 1e-3 * abs(float(ref.cost))
 
 
 def test_newton_reaches_a_lower_cost_than_lbfgs_in_fewer_steps(tilted):

@@ -110,13 +110,14 @@ SHARDING_SCRIPT = textwrap.dedent(
     import json, jax, numpy as np
     from fusion_jax import FusionConfig
     from train._data import BatchSampler, SourceSpec, load_source
-    from train._loop import TrainConfig, Trainer, init_variables, make_model
+    from train._loop import TrainConfig, Trainer, make_model
+    from _networks import random_variables
     assert len(jax.devices()) == 2, jax.devices()
     cfg = FusionConfig(num_bins=16, width=32, height=24)
     src = [load_source(SourceSpec("synthetic", "1", 1.0), cfg, synthetic_dir=SYNTH, synthetic_frames=4)]
     model = make_model("tiny", 16, 8, (8, 8, 8))
     tc = TrainConfig(steps=3, batch_size=4, lr=1e-2, warmup_steps=1)
-    v = init_variables(model, cfg, 0, None)
+    v = random_variables(model, (1, 24, 32, 3))  # no compiled model.init (tests/_networks.py)
     sampler = BatchSampler(src, 4, 0)
     out = {}
     for n in (1, 2):
@@ -135,6 +136,7 @@ SHARDING_SCRIPT = textwrap.dedent(
 
 def test_data_parallel_loss_equals_single_device(tmp_path):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "tests"), env.get("PYTHONPATH", "")])
     code = f"SYNTH = {str(tmp_path)!r}\n" + SHARDING_SCRIPT
     r = subprocess.run(
         [sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
