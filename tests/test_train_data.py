@@ -90,6 +90,9 @@ def test_prefetcher_in_order(synth):
 def test_unusable_sources(tmp_path):
     with pytest.raises(DataError, match="evaluation only"):
         load_source(SourceSpec("7scenes", str(tmp_path / "tum" / "fr1_desk")), CFG)
+    for kind in ("dvmvs", "scannet"):  # every real-folder kind refuses TUM, by folder or sequence name
+        with pytest.raises(DataError, match="evaluation only"):
+            load_source(SourceSpec(kind, str(tmp_path / "rgbd_dataset_freiburg1_xyz")), CFG)
     (tmp_path / "empty").mkdir()
     with pytest.raises(DataError, match="empty"):
         load_source(SourceSpec("7scenes", str(tmp_path / "empty")), CFG)
