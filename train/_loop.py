@@ -348,7 +348,11 @@ def run(
         save(trainer.step)
     summary = {"step": trainer.step, "last_metrics": last, "validation": last_val}
     if export_path is not None and trainer.step >= tc.steps:
-        export(trainer, Path(export_path), metadata | {"validation": last_val})
+        export(
+            trainer,
+            Path(export_path),
+            metadata | {"validation": last_val, "wall_time_s": time.time() - t_start},
+        )
         summary["exported"] = str(export_path)
     mngr.close()
     return summary

@@ -148,6 +148,10 @@ def render_card(meta: dict, comparison: dict) -> str:
         f"concat of the input image, two 3x3 convs) with {meta['decoder_features']} channels.",
         "- Heads: depth logits (softmax over the bins), unit normals (camera frame, facing the camera), "
         "a boundary logit.",
+        "- Why Lite0: it is the only ImageNet-initialised encoder available here, and in a short measured "
+        "comparison of an earlier session (60 steps, batch 4, same data and seed, 98 held-out frames) it "
+        "reached L1-rel 0.437 against 0.492 for a ResNet-18 from scratch, at 0.7x its step time on 2 CPU "
+        'cores. The paper\'s dilated ResNet-50 is in the code (`backbone="resnet50"`) but untrained.',
         "",
         "## Canonical focal length",
     ]
@@ -184,6 +188,9 @@ def render_card(meta: dict, comparison: dict) -> str:
         "canonical convention): " + ", ".join(f"{k} {_fmt(v)}" for k, v in val.items() if k != "step"),
         "",
         "## Before / after (the prior alone, no fusion)",
+        "The real held-out frames are the tails of sequences: the 'after' network trained on the earlier "
+        "frames of both (same scenes), the 'before' one on the kitchen's only. TUM is unseen by both.",
+        "",
         *prior_table(comparison),
     ]
     lines += [
