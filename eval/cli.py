@@ -93,6 +93,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-download", action="store_true", help="never download a missing TUM sequence")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--record",
+        action="store_true",
+        help="also write the summary OUT/<sequence>.json that `make readme` renders (the committed results)",
+    )
     return p
 
 
@@ -202,9 +207,9 @@ def _run(args, out_root: Path, argv=None) -> int:
     result.command = shlex.join(["python", "-m", "eval", *(sys.argv[1:] if argv is None else argv)])
     result.machine = machine_record()
     out = write_report(result, name, config, out_root / _safe_name(args))
-    # The summary beside the folder (results/<name>.json) is what the README's tables are made from.
-    with atomic_file(out_root / f"{_safe_name(args)}.json") as tmp:
-        tmp.write_text((out / "metrics.json").read_text())
+    if args.record:  # the summary the README's results are made from (results/<name>.json, committed)
+        with atomic_file(out_root / f"{_safe_name(args)}.json") as tmp:
+            tmp.write_text((out / "metrics.json").read_text())
     print(markdown_tables(result, name))
     print(
         f"done: {len(result.keyframes)} keyframes from {result.frames} frames "

@@ -70,7 +70,7 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
     )
     stale = out / f".tiny.tmp-{int(dead.stdout)}-abc123"
     stale.mkdir(parents=True)
-    r = run_cli("--path", str(seq), "--out", str(out), "--no-progress")
+    r = run_cli("--path", str(seq), "--out", str(out), "--no-progress", "--record")
     assert r.returncode == 0, r.stderr[-2000:]
     folder = out / "tiny"
     assert f"results in {folder}/" in r.stdout
@@ -121,6 +121,7 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
     # The summary beside the folder is what the README's results are generated from (eval.readme).
     summary = json.loads((out / "tiny.json").read_text())
     assert summary == metrics and summary["command"].startswith("python -m eval --path ")
+    assert summary["command"].endswith("--record")
     assert summary["machine"]["cpu_count"] >= 1 and summary["num_bins"] == 64
     from eval.readme import render
 

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -306,9 +308,17 @@ def run(
         )
 
     loader = Prefetcher(sampler, start, stop)
+    # Ctrl-C is deferred to the end of the step: the step donates the state's buffers, so an interrupt
+    # inside it would leave no state to checkpoint. The handler only notes it; the loop raises it.
+    interrupted: list[int] = []
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGINT, lambda signum, frame: interrupted.append(signum))
     try:
         for step, batch in loader:
             trainer.state, metrics = trainer.train_step(trainer.state, trainer.put_batch(batch))
+            if interrupted:
+                raise KeyboardInterrupt
             imgs += tc.batch_size
             done = step + 1
             if done % tc.log_every == 0 or done == stop:
@@ -342,6 +352,8 @@ def run(
         mngr.close()
         raise TrainInterrupted(trainer.step, workdir) from None
     finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
         loader.close()
         bar.close()
     if mngr.latest_step() != trainer.step:
