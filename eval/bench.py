@@ -19,8 +19,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import platform
 import shlex
 import sys
 import time
@@ -33,6 +31,8 @@ import numpy as np
 
 import fusion_jax as fj
 from fusion_jax.data import DEFAULT_EVAL_SEED, load_tum, write_synthetic_sequence
+
+from .cli import machine_record
 
 
 def median_ms(fn, repeats: int) -> float:
@@ -167,10 +167,7 @@ def main(argv=None) -> int:
     state = fj.init_keyframe(kf.image, kf.world_from_camera, prior, config)
     r = {
         "command": shlex.join(["python", "-m", "eval.bench", *(sys.argv[1:] if argv is None else argv)]),
-        "device": f"{jax.devices()[0].platform}:{jax.devices()[0].device_kind}",
-        "cpu_count": os.cpu_count(),
-        "machine": platform.machine(),
-        "jax": jax.__version__,
+        **machine_record(),
         "resolution": f"{config.width}x{config.height}x{config.num_bins}",
         "prior": prior_name,
     }

@@ -48,15 +48,12 @@ class NetworkPriorSource(PriorSource):
         self.histogram = jnp.asarray(self.network.mean_distribution)
         if "lambda_normal" in meta:  # written by `python -m train.calibrate`
             self.lambda_normal = float(meta["lambda_normal"])
-        if "fusion_calibration" in meta:  # written by `python -m train.calibrate_fusion`
-            fitted = meta["fusion_calibration"]
-            try:
-                self.calibration = fj.FusionCalibration.from_dict(
-                    {k: v for k, v in fitted.items() if k not in ("model", "fit", "warp_fit")}
-                )
-            except (TypeError, ValueError) as e:
-                raise DataError(f"{self.name}: bad fusion_calibration in the checkpoint ({e})") from None
-            self.calibration_name = f"fitted ({fitted.get('model', '?')})"
+        try:  # written by `python -m train.calibrate_fusion`
+            self.calibration = self.network.fusion_calibration
+        except (TypeError, ValueError) as e:
+            raise DataError(f"{self.name}: bad fusion_calibration in the checkpoint ({e})") from None
+        if self.calibration is not None:
+            self.calibration_name = f"fitted ({meta['fusion_calibration'].get('model', '?')})"
 
     def __call__(self, image, intrinsics: fj.Intrinsics) -> fj.Prior:
         return self.network.predict(image, intrinsics)

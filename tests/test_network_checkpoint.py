@@ -142,3 +142,29 @@ def test_shipped_checkpoint_loads():
     assert hist.shape == (64,) and abs(hist.sum() - 1) < 1e-4
     assert m["steps"] > 0 and "l1_rel_expected" in m["validation"]
     assert all(d["kind"] != "tum" for d in m["training_data"])
+
+
+def test_stored_fusion_calibration_is_read_once_for_every_user(tiny, tmp_path):
+    """PriorNetwork.fusion_calibration: None without one; the values without the fit's records beside
+    them; an unknown or out-of-range field is an error, not silently dropped."""
+    _, v, meta = tiny
+    plain = PriorNetwork.from_checkpoint(save_checkpoint(tmp_path / "p.msgpack", v, meta))
+    assert plain.fusion_calibration is None
+    stored = {
+        "prior_temperature": 1.5,
+        "warp_weight": 0.25,
+        "model": "m",
+        "fit": {"steps": 3},
+        "warp_fit": {},
+    }
+    net = PriorNetwork.from_checkpoint(
+        save_checkpoint(tmp_path / "c.msgpack", v, meta | {"fusion_calibration": stored})
+    )
+    cal = net.fusion_calibration
+    assert float(cal.prior_temperature) == 1.5 and float(cal.warp_weight) == 0.25
+    for bad in ({"tempreature": 1.0}, {"prior_temperature": -1.0}):
+        broken = PriorNetwork.from_checkpoint(
+            save_checkpoint(tmp_path / "b.msgpack", v, meta | {"fusion_calibration": bad})
+        )
+        with pytest.raises(ValueError):
+            _ = broken.fusion_calibration

@@ -28,7 +28,6 @@ import jax
 import numpy as np
 
 import fusion_jax as fj
-from fusion_jax._calibration import FIELDS
 from fusion_jax.data import (
     DEFAULT_EVAL_SEED,
     DataError,
@@ -112,10 +111,7 @@ def main(argv=None) -> int:
     network = PriorNetwork(dataclasses.replace(ckpt, metadata=meta))
     # On the volumes `make eval` fuses: with the fitted likelihood calibration when the checkpoint has one
     # (run train.calibrate_fusion first, then this again), else the paper's model.
-    fitted = meta.get("fusion_calibration")
-    calibration = (
-        fj.FusionCalibration.from_dict({k: v for k, v in fitted.items() if k in FIELDS}) if fitted else None
-    )
+    calibration = network.fusion_calibration
     scores = tune_lambda(network, tuning_frames, config, calibration)
     best = min(scores, key=scores.get)
     meta["lambda_normal"] = best

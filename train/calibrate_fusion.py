@@ -419,7 +419,7 @@ def fit_warp(args, network, ckpt, sources, config, log) -> int:
     """``--warp-only``: keep the checkpoint's fitted calibration and fit its warp weight gamma on
     consecutive keyframe pairs (the previous keyframe fused with its frames, warped into the next)."""
     stored = dict(ckpt.metadata.get("fusion_calibration", {}))
-    base = fj.FusionCalibration.from_dict({k: v for k, v in stored.items() if k in FIELDS})
+    base = network.fusion_calibration or fj.FusionCalibration.paper(config)
     rng = np.random.default_rng(1)
     fit_parts, held_parts = [], []
     t0 = time.perf_counter()

@@ -11,6 +11,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .._bins import scale_depth_distribution
+from .._calibration import FusionCalibration
 from .._camera import Intrinsics
 from .._config import FusionConfig
 from .._prior import Prior, constant_prior
@@ -19,6 +20,7 @@ from ._model import DepthPriorNet
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
 DEFAULT_CHECKPOINT = ASSETS / "prior_efficientnet_lite0.msgpack"
+_FIT_RECORDS = ("model", "fit", "warp_fit")
 
 
 class PriorNetwork:
@@ -77,6 +79,16 @@ class PriorNetwork:
     def outputs(self, images: Float[ArrayLike, "B H W 3"]) -> dict[str, Array]:
         """Raw network outputs for a batch of RGB [0, 1] images."""
         return self._apply(self.variables, jnp.asarray(images, jnp.float32))
+
+    @property
+    def fusion_calibration(self) -> FusionCalibration | None:
+        """The likelihood calibration ``python -m train.calibrate_fusion`` stored in the metadata (None: it
+        has none, the paper's model applies). ValueError on an unknown or out-of-range value."""
+        stored = self.metadata.get("fusion_calibration")
+        if stored is None:
+            return None
+        # The fit's records stored beside the values.
+        return FusionCalibration.from_dict({k: v for k, v in stored.items() if k not in _FIT_RECORDS})
 
     @property
     def canonical_focal(self) -> float | None:
