@@ -304,7 +304,7 @@ def canonical_depth(depth: np.ndarray, focal: float, canonical_focal: float | No
 def _example(fs: FrameSet, i: int):
     return (
         fs.images[i].astype(np.float32) / 255.0,
-        fs.depths[i].copy(),
+        fs.depths[i],
         fs.normals[i].astype(np.float32),
         fs.boundaries[i].astype(np.float32),
     )

@@ -245,7 +245,7 @@ def main(argv=None) -> int:
     except (CheckpointError, DataError, OSError, json.JSONDecodeError) as e:
         print(f"python -m train.model_card: error: {e}", file=sys.stderr)
         return 2
-    print(f"wrote {args.card} and {args.json}")
+    print(f"wrote {args.card}" + ("" if args.reuse else f" and {args.json}"))
     return 0
 
 
