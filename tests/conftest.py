@@ -1,5 +1,7 @@
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -11,6 +13,45 @@ sys.path.insert(0, str(Path(__file__).parent))
 SHARED_DATA = Path(
     os.environ.get("FUSION_SHARED_DATA") or Path(__file__).resolve().parents[1].parent / "shared" / "data"
 )
+
+# The suite is bound by XLA compilation (one optimistix program per solver x regulariser x
+# transformation, most on 8x6 images), not by running what it compiles. So, for the suite only:
+# - one persistent compilation cache for the whole run, shared by the xdist workers and the CLI
+#   subprocesses (which compile the same programs again), created empty and removed at the end, so
+#   nothing outside the repository and ../shared is read;
+# - XLA's optimisation passes off (JAX's own `jax_disable_most_optimizations`): they change speed and
+#   float rounding, not what a program computes. The end-to-end CLI runs (`user_env()`) keep the
+#   default compiler, as users run it.
+# A variable already set by whoever runs pytest wins.
+_SUITE_ENV = {"JAX_DISABLE_MOST_OPTIMIZATIONS": "1", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.3"}
+
+
+def pytest_configure(config):
+    if hasattr(config, "workerinput"):  # an xdist worker: it inherited the controller's environment
+        return
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        cache = tempfile.mkdtemp(prefix="fusion_jax_suite_xla_")
+        config._fusion_jax_cache = cache
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = cache
+    for key, value in _SUITE_ENV.items():
+        os.environ.setdefault(key, value)
+    # jax may already be imported (a plugin): its config reads the environment only once.
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    jax.config.update(
+        "jax_persistent_cache_min_compile_time_secs",
+        float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+    )
+    jax.config.update(
+        "jax_disable_most_optimizations", os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] not in ("", "0")
+    )
+
+
+def pytest_unconfigure(config):
+    cache = getattr(config, "_fusion_jax_cache", None)
+    if cache is not None:
+        shutil.rmtree(cache, ignore_errors=True)
 
 
 @pytest.fixture

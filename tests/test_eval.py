@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from _suite import user_env
 
 from eval.cli import main
 from eval.metrics import average_metrics, depth_metrics, error_sums, pooled_metrics
@@ -39,9 +40,9 @@ def tiny_sequence(tmp_path_factory):
     return write_synthetic_sequence(tmp_path_factory.mktemp("seq") / "tiny", seed=11, num_frames=4)
 
 
-def run_cli(*args, cwd=ROOT):
+def run_cli(*args, cwd=ROOT, env=None):
     return subprocess.run(
-        [sys.executable, "-m", "eval", *args], cwd=cwd, capture_output=True, text=True, timeout=900
+        [sys.executable, "-m", "eval", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=900
     )
 
 
@@ -70,7 +71,8 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
     )
     stale = out / f".tiny.tmp-{int(dead.stdout)}-abc123"
     stale.mkdir(parents=True)
-    r = run_cli("--path", str(seq), "--out", str(out), "--no-progress", "--record")
+    # The compiler as users have it (conftest turns XLA's optimisations off for the unit tests).
+    r = run_cli("--path", str(seq), "--out", str(out), "--no-progress", "--record", env=user_env())
     assert r.returncode == 0, r.stderr[-2000:]
     folder = out / "tiny"
     assert f"results in {folder}/" in r.stdout
