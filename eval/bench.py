@@ -164,7 +164,7 @@ def main(argv=None) -> int:
             network = source.network
             prior = network.predict(kf.image, kf.intrinsics)
             prior_name = f"{'shipped ' if args.checkpoint is None else ''}network ({source.name})"
-    state = fj.init_keyframe(kf.image, kf.world_from_camera, prior, config)
+    state = fj.init_keyframe(kf.image, kf.pose, prior, config)
     r = {
         "command": shlex.join(["python", "-m", "eval.bench", *(sys.argv[1:] if argv is None else argv)]),
         **machine_record(),
@@ -173,7 +173,7 @@ def main(argv=None) -> int:
     }
 
     r["photometric_update_ms"] = median_ms(
-        lambda: fj.add_frame(state, ref.image, ref.world_from_camera, k, config).probabilities, args.repeats
+        lambda: fj.add_frame(state, ref.image, ref.pose, k, config).probabilities, args.repeats
     )
     rel = np.linalg.inv(ref.world_from_camera) @ kf.world_from_camera
     r["opencv_plane_sweep_ms"] = median_ms(
@@ -183,7 +183,7 @@ def main(argv=None) -> int:
         lambda: opencv_homography_sweep(kf.image, ref.image, k, rel, config), args.repeats
     )
     # The cost volumes agree where both are valid (a check that the baselines do the same work).
-    pose_rk = fj.relative_pose(fj.as_pose(kf.world_from_camera), fj.as_pose(ref.world_from_camera))
+    pose_rk = fj.relative_pose(kf.pose, ref.pose)
     ours, valid = fj.photometric_cost_volume(kf.image, ref.image, k, pose_rk, config)
     theirs = np.moveaxis(opencv_plane_sweep(kf.image, ref.image, k, rel, config), 0, -1)
     r["cost_volume_max_rel_diff_vs_opencv"] = cost_volume_rel_diff(ours, valid, theirs)
@@ -191,7 +191,7 @@ def main(argv=None) -> int:
     r["cost_volume_max_rel_diff_vs_homography"] = cost_volume_rel_diff(ours, valid, theirs)
 
     for f in frames[1:]:
-        state = fj.add_frame(state, f.image, f.world_from_camera, k, config)
+        state = fj.add_frame(state, f.image, f.pose, k, config)
 
     def extract(solver, cfg=config):
         return fj.extract(state, k, cfg, "normals", "argmax", solver)
@@ -223,9 +223,9 @@ def main(argv=None) -> int:
         lam = source.lambda_normal
         cal_config = dataclasses.replace(config, lambda_normal=lam)
         cal = source.calibration
-        cal_state = fj.init_keyframe(kf.image, kf.world_from_camera, prior, config, calibration=cal)
+        cal_state = fj.init_keyframe(kf.image, kf.pose, prior, config, calibration=cal)
         for f in frames[1:]:
-            cal_state = fj.add_frame(cal_state, f.image, f.world_from_camera, k, config, calibration=cal)
+            cal_state = fj.add_frame(cal_state, f.image, f.pose, k, config, calibration=cal)
         r["extraction_calibrated_lambda"] = lam
         r["calibrated_settings"] = (
             f"lambda_normal = {lam:g}, likelihood calibration: {source.calibration_name}"

@@ -156,7 +156,7 @@ class _Keyframe:
         # Photometric-only: the uniform distribution, with the network's normals for the regulariser.
         photometric_prior = fj.Prior(fj.uniform_prior(config).probabilities, prior.normals, prior.boundaries)
         constant = prior_source.constant(prior)
-        image, pose = frame.image, frame.world_from_camera
+        image, pose = frame.image, frame.pose
         warp = "warping" if previous is not None else "photometric"
         # The likelihood calibration (None: the paper's); the constant-prior baseline stays raw.
         self.calibration = cal = prior_source.calibration
@@ -175,7 +175,7 @@ class _Keyframe:
             stage,
             fj.init_keyframe,
             self.frame.image,
-            self.frame.world_from_camera,
+            self.frame.pose,
             prior,
             self.config,
             previous=previous and previous.states[name],
@@ -194,7 +194,7 @@ class _Keyframe:
                 fj.add_frame,
                 self.states[name],
                 frame.image,
-                frame.world_from_camera,
+                frame.pose,
                 frame.intrinsics,
                 self.config,
                 calibration=self.calibration,
@@ -285,7 +285,7 @@ def evaluate_sequence(
                 fj.inlier_fraction,
                 current.states["fused"],
                 frame.image,
-                frame.world_from_camera,
+                frame.pose,
                 frame.intrinsics,
                 config,
             )

@@ -46,9 +46,9 @@ def main(argv=None) -> int:
     cal = None if args.paper else source.calibration
     if not args.paper and source.lambda_normal is not None:
         config = dataclasses.replace(config, lambda_normal=source.lambda_normal)
-    state = fj.init_keyframe(kf.image, kf.world_from_camera, source(kf.image, k), config, calibration=cal)
+    state = fj.init_keyframe(kf.image, kf.pose, source(kf.image, k), config, calibration=cal)
     for f in frames[1:]:
-        state = fj.add_frame(state, f.image, f.world_from_camera, k, config, calibration=cal)
+        state = fj.add_frame(state, f.image, f.pose, k, config, calibration=cal)
     print(f"lambda_normal = {config.lambda_normal:g}, likelihood: {'paper' if cal is None else 'calibrated'}")
 
     h, w = config.shape

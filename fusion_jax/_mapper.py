@@ -36,9 +36,13 @@ from ._prior import Prior
 
 
 class KeyframeState(eqx.Module):
-    """One keyframe: its image and pose, its probability volume, its prior and how many frames it fused."""
+    """One keyframe: its image and pose, its probability volume, its prior and how many frames it fused.
+
+    ``normalised`` is ``normalise_image(image)``, computed once when the keyframe is made: every frame's
+    cost volume and inlier test compare against it."""
 
     image: Float[Array, "H W 3"]
+    normalised: Float[Array, "H W 3"]
     world_from_keyframe: jaxlie.SE3
     probabilities: Float[Array, "H W K"]
     prior: Prior
@@ -80,6 +84,9 @@ def _check_calibration(calibration) -> FusionCalibration | None:
     return calibration
 
 
+_normalise = jit(normalise_image)  # its own jit: see normalised_cost_volume
+
+
 def _check_intrinsics(intrinsics, name: str = "intrinsics") -> Intrinsics:
     if not isinstance(intrinsics, Intrinsics):
         raise ValueError(f"{name}: need a fusion_jax.Intrinsics, got {type(intrinsics).__name__}")
@@ -87,7 +94,7 @@ def _check_intrinsics(intrinsics, name: str = "intrinsics") -> Intrinsics:
 
 
 @jit
-def _init_keyframe(image, pose, prior, config, previous, intrinsics, calibration):
+def _init_keyframe(image, normalised, pose, prior, config, previous, intrinsics, calibration):
     probabilities = prior.probabilities / jnp.sum(prior.probabilities, axis=-1, keepdims=True)
     if calibration is not None:  # the tempered, uniform-mixed prior (see _calibration.py)
         probabilities = calibrated_prior(probabilities, calibration, config)
@@ -98,7 +105,7 @@ def _init_keyframe(image, pose, prior, config, previous, intrinsics, calibration
             probabilities = fuse_warped(probabilities, warped, calibration, config)
         else:
             probabilities = fuse(probabilities, warped, config)
-    return KeyframeState(image, pose, probabilities, prior, jnp.asarray(0, jnp.int32))
+    return KeyframeState(image, normalised, pose, probabilities, prior, jnp.asarray(0, jnp.int32))
 
 
 def init_keyframe(
@@ -125,10 +132,7 @@ def init_keyframe(
             raise ValueError("intrinsics: needed to warp the previous keyframe's volume, got None")
         _check_intrinsics(intrinsics)
     calibration = _check_calibration(calibration)
-    return _init_keyframe(image, pose, prior, config, previous, intrinsics, calibration)
-
-
-_normalise = jit(normalise_image)  # its own jit: see normalised_cost_volume
+    return _init_keyframe(image, _normalise(image), pose, prior, config, previous, intrinsics, calibration)
 
 
 @jit
@@ -167,9 +171,7 @@ def add_frame(
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
     calibration = _check_calibration(calibration)
-    return _add_frame(
-        state, _normalise(state.image), _normalise(image), pose, intrinsics, config, calibration
-    )
+    return _add_frame(state, state.normalised, _normalise(image), pose, intrinsics, config, calibration)
 
 
 @jit
@@ -196,7 +198,7 @@ def inlier_fraction(
     _check_intrinsics(intrinsics)
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
-    return _inlier_fraction(state, _normalise(state.image), _normalise(image), pose, intrinsics, config)
+    return _inlier_fraction(state, state.normalised, _normalise(image), pose, intrinsics, config)
 
 
 def needs_new_keyframe(fraction, config: FusionConfig) -> bool:

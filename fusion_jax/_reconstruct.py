@@ -29,7 +29,7 @@ import numpy as np
 from jaxtyping import Bool, Float, UInt8
 from tqdm import tqdm
 
-from ._camera import Intrinsics
+from ._camera import Intrinsics, as_pose
 from ._config import FusionConfig
 from ._extraction import Init, Regulariser, Solver
 from ._mapper import add_frame, extract, init_keyframe, inlier_fraction, needs_new_keyframe
@@ -113,7 +113,7 @@ def reconstruct(
     n = len(images)
     if n < 2:
         raise ValueError(f"images: need at least 2, got {n}")
-    poses = _poses(poses, n)
+    poses = [as_pose(p, f"poses[{i}]") for i, p in enumerate(_poses(poses, n))]  # converted once each
     keyframes: list[KeyframeDepth] = []
     state, index = None, 0
 

@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jaxlie
@@ -53,9 +54,7 @@ def tilted():
     _, depth, normals = plane.render(POSES[0], k, 48, 64)
     state = fused_volume(plane, cfg, k)
     prior = fj.Prior(state.probabilities, jnp.asarray(normals), jnp.zeros((48, 64)))
-    state = fj.KeyframeState(
-        state.image, state.world_from_keyframe, state.probabilities, prior, state.frames_fused
-    )
+    state = eqx.tree_at(lambda s: s.prior, state, prior)
     return cfg, k, jnp.asarray(depth), state
 
 

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
+import jaxlie
 import numpy as np
 
-from .._camera import Intrinsics
+from .._camera import Intrinsics, as_pose
 
 
 class DataError(ValueError):
@@ -36,6 +38,12 @@ class Frame:
     name: str
     normals: np.ndarray | None = None
     boundaries: np.ndarray | None = None
+
+    @functools.cached_property
+    def pose(self) -> jaxlie.SE3:
+        """``world_from_camera`` as a ``jaxlie.SE3``, converted (and checked) once: the mapper's functions
+        take either, and a matrix would be converted again by every call."""
+        return as_pose(self.world_from_camera, f"{self.name}: world_from_camera")
 
 
 @dataclasses.dataclass(frozen=True)
