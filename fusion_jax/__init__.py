@@ -2,122 +2,77 @@
 
 The numerical core is pure JAX (arrays in, arrays out); I/O lives in ``fusion_jax.data``, the network
 in ``fusion_jax.network``, the evaluation and training CLIs in ``eval`` and ``train``.
+
+    state = init_keyframe(image, pose, prior, config)          # the volume starts as the prior
+    state = add_frame(state, image, pose, intrinsics, config)  # fuse a reference frame
+    extract_depth(state.probabilities, intrinsics, config,     # the depth map
+                  regulariser=NormalRegulariser.from_prior(state.prior), solver=StencilNewton())
 """
 
-from ._bins import bin_depths, bin_edges, depth_to_bin, scale_depth_distribution
-from ._calibration import (
-    FusionCalibration,
-    calibrated_photometric_log_likelihood,
-    calibrated_prior,
-    calibrated_prior_log,
-    frame_weight,
-    fuse_warped,
-)
-from ._camera import Intrinsics, as_pose, backproject, relative_pose
-from ._config import FusionConfig
-from ._extraction import (
-    Extraction,
-    argmax_depth,
-    expected_depth,
-    extract_depth,
-    extraction_cost,
-    initial_depth,
-)
-from ._fusion import fuse, fuse_log_likelihood
-from ._image import bilinear_sample, box_sum_3x3, normalise_image
-from ._kde import kde_log_pdf, kde_neg_log_pdf_curvature, kde_pdf
-from ._mapper import (
-    KeyframeState,
-    add_frame,
-    extract,
-    init_keyframe,
-    inlier_fraction,
-    needs_new_keyframe,
-)
-from ._newton import AbstractCoupling, StencilNewton
-from ._occupancy import (
-    distribution_to_occupancy,
-    occupancy_to_distribution,
-    warp_distribution,
-    warp_occupancy,
-)
-from ._photometric import (
-    normalised_cost_volume,
-    patch_ssd,
-    photometric_cost_volume,
-    photometric_log_likelihood,
-    photometric_logits,
-    warp_coordinates,
-)
-from ._prior import Prior, constant_prior, uniform_prior
-from ._reconstruct import KeyframeDepth, Reconstruction, point_cloud, reconstruct
-from ._regularisers import normal_cost, normal_cost_hessian, normal_residuals, tv_cost, tv_cost_majoriser
-from ._stencil import Multigrid, Stencil, solve_stencil
-from ._uncertainty import depth_std, entropy
-
-__all__ = [
-    "AbstractCoupling",
-    "Extraction",
-    "FusionCalibration",
-    "FusionConfig",
-    "Intrinsics",
-    "KeyframeDepth",
-    "KeyframeState",
-    "Multigrid",
-    "Prior",
-    "Reconstruction",
-    "Stencil",
-    "StencilNewton",
-    "add_frame",
-    "argmax_depth",
-    "as_pose",
-    "backproject",
-    "bilinear_sample",
-    "bin_depths",
-    "bin_edges",
-    "scale_depth_distribution",
-    "box_sum_3x3",
-    "calibrated_photometric_log_likelihood",
-    "calibrated_prior",
-    "calibrated_prior_log",
-    "constant_prior",
-    "depth_std",
-    "depth_to_bin",
-    "distribution_to_occupancy",
-    "entropy",
-    "expected_depth",
-    "extract",
-    "extract_depth",
-    "extraction_cost",
-    "fuse",
-    "fuse_log_likelihood",
-    "fuse_warped",
-    "frame_weight",
-    "init_keyframe",
-    "initial_depth",
-    "inlier_fraction",
-    "kde_log_pdf",
-    "kde_neg_log_pdf_curvature",
-    "kde_pdf",
-    "needs_new_keyframe",
-    "normal_cost",
-    "normal_cost_hessian",
-    "normal_residuals",
-    "normalise_image",
-    "normalised_cost_volume",
-    "occupancy_to_distribution",
-    "patch_ssd",
-    "photometric_cost_volume",
-    "photometric_log_likelihood",
-    "photometric_logits",
-    "point_cloud",
-    "reconstruct",
-    "relative_pose",
-    "solve_stencil",
-    "tv_cost",
-    "tv_cost_majoriser",
-    "uniform_prior",
-    "warp_coordinates",
-    "warp_distribution",
-    "warp_occupancy",
-]
+from ._bins import bin_depths as bin_depths
+from ._bins import bin_edges as bin_edges
+from ._bins import depth_to_bin as depth_to_bin
+from ._bins import scale_depth_distribution as scale_depth_distribution
+from ._calibration import FusionCalibration as FusionCalibration
+from ._calibration import calibrated_photometric_log_likelihood as calibrated_photometric_log_likelihood
+from ._calibration import calibrated_prior as calibrated_prior
+from ._calibration import calibrated_prior_log as calibrated_prior_log
+from ._calibration import frame_weight as frame_weight
+from ._calibration import fuse_warped as fuse_warped
+from ._camera import Intrinsics as Intrinsics
+from ._camera import as_pose as as_pose
+from ._camera import backproject as backproject
+from ._camera import relative_pose as relative_pose
+from ._config import FusionConfig as FusionConfig
+from ._extraction import argmax_depth as argmax_depth
+from ._extraction import expected_depth as expected_depth
+from ._extraction import extract_depth as extract_depth
+from ._fusion import fuse as fuse
+from ._fusion import fuse_log_likelihood as fuse_log_likelihood
+from ._image import box_sum_3x3 as box_sum_3x3
+from ._image import normalise_image as normalise_image
+from ._kde import kde_log_pdf as kde_log_pdf
+from ._kde import kde_neg_log_pdf_curvature as kde_neg_log_pdf_curvature
+from ._kde import kde_pdf as kde_pdf
+from ._mapper import KeyframeState as KeyframeState
+from ._mapper import add_frame as add_frame
+from ._mapper import init_keyframe as init_keyframe
+from ._mapper import inlier_fraction as inlier_fraction
+from ._mapper import needs_new_keyframe as needs_new_keyframe
+from ._newton import AbstractCoupling as AbstractCoupling
+from ._newton import StencilQuasiNewton as StencilQuasiNewton
+from ._occupancy import distribution_to_occupancy as distribution_to_occupancy
+from ._occupancy import occupancy_to_distribution as occupancy_to_distribution
+from ._occupancy import warp_distribution as warp_distribution
+from ._occupancy import warp_occupancy as warp_occupancy
+from ._photometric import normalised_cost_volume as normalised_cost_volume
+from ._photometric import patch_ssd as patch_ssd
+from ._photometric import photometric_cost_volume as photometric_cost_volume
+from ._photometric import photometric_log_likelihood as photometric_log_likelihood
+from ._photometric import photometric_logits as photometric_logits
+from ._photometric import warp_coordinates as warp_coordinates
+from ._prior import Prior as Prior
+from ._prior import constant_prior as constant_prior
+from ._prior import uniform_prior as uniform_prior
+from ._reconstruct import KeyframeDepth as KeyframeDepth
+from ._reconstruct import Reconstruction as Reconstruction
+from ._reconstruct import point_cloud as point_cloud
+from ._reconstruct import reconstruct as reconstruct
+from ._regularisers import REGULARISERS as REGULARISERS
+from ._regularisers import AbstractRegulariser as AbstractRegulariser
+from ._regularisers import NoRegulariser as NoRegulariser
+from ._regularisers import NormalRegulariser as NormalRegulariser
+from ._regularisers import TVRegulariser as TVRegulariser
+from ._solvers import SOLVERS as SOLVERS
+from ._solvers import AbstractExtractionSolver as AbstractExtractionSolver
+from ._solvers import Extraction as Extraction
+from ._solvers import ExtractionCost as ExtractionCost
+from ._solvers import HierarchicalLBFGS as HierarchicalLBFGS
+from ._solvers import NoSolver as NoSolver
+from ._solvers import PaperGD as PaperGD
+from ._solvers import StencilNewton as StencilNewton
+from ._stencil import Multigrid as Multigrid
+from ._stencil import Stencil as Stencil
+from ._stencil import solve_stencil as solve_stencil
+from ._uncertainty import depth_std as depth_std
+from ._uncertainty import entropy as entropy

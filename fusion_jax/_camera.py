@@ -68,6 +68,13 @@ class Intrinsics(eqx.Module):
         return jnp.stack([u, v], axis=-1), z
 
 
+def check_intrinsics(intrinsics, name: str = "intrinsics") -> Intrinsics:
+    """``intrinsics`` when it is an ``Intrinsics``; one ValueError naming ``name`` otherwise."""
+    if not isinstance(intrinsics, Intrinsics):
+        raise ValueError(f"{name}: need a fusion_jax.Intrinsics, got {type(intrinsics).__name__}")
+    return intrinsics
+
+
 def backproject(depth: Float[ArrayLike, "H W"], intrinsics: Intrinsics) -> Float[Array, "H W 3"]:
     """Camera-frame 3D points X = d K^-1 [u, v, 1]."""
     depth = check_array(depth, "depth", ndim=2)

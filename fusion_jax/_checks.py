@@ -94,3 +94,25 @@ def check_weight(value, name: str, *, positive: bool = False) -> None:
     ok = np.isfinite(value) and (value > 0 if positive else value >= 0)
     if not ok:
         raise ValueError(f"{name}: must be finite and {'> 0' if positive else '>= 0'}, got {value!r}")
+
+
+def as_weight(value, name: str):
+    """A weight as a float scalar array: a pytree leaf, so a jitted function traces it (a sweep over its
+    values compiles once). A concrete value must be a finite number >= 0 (``check_weight``); a traced
+    one (a weight built inside ``jit`` or ``vmap``) cannot be checked and is taken as it is."""
+    if isinstance(value, jax.core.Tracer):
+        return value
+    if isinstance(value, jax.Array | np.ndarray):
+        if value.shape != () or not np.issubdtype(value.dtype, np.number) or value.dtype == np.bool_:
+            raise ValueError(f"{name}: must be a number, got an array of shape {value.shape} ({value.dtype})")
+        value = value.item()
+    check_weight(value, name)
+    return jnp.asarray(value, jnp.result_type(float))
+
+
+def check_count(value, name: str) -> None:
+    """An int >= 0 (a step budget); bools and floats are not counts."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ValueError(f"{name}: must be an int, got {value!r}")
+    if value < 0:
+        raise ValueError(f"{name}: must be >= 0, got {value!r}")

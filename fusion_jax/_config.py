@@ -13,8 +13,11 @@ from ._checks import check_weight
 class FusionConfig:
     """Hyper-parameters of the probability-volume pipeline.
 
-    Frozen and hashable, so it can be a static argument of ``jax.jit``.
-    Defaults follow Laidlow et al. (ICRA 2020) where the paper gives a value.
+    Frozen and hashable, so it can be a static argument of ``jax.jit``: it holds what fixes the shapes
+    and the discretisation (bins, resolution, KDE bandwidth) and the photometric and fusion constants.
+    The extraction's regulariser weights and solver tolerances are fields of the regulariser and solver
+    objects (``NormalRegulariser``, ``StencilNewton``, ...), so a sweep over them does not change the
+    config. Defaults follow Laidlow et al. (ICRA 2020) where the paper gives a value.
     """
 
     # Depth discretisation: K bins, uniform in log-depth between min and max (metres).
@@ -31,21 +34,6 @@ class FusionConfig:
     probability_floor: float = 1e-12
     # KDE bandwidth (metres).
     kde_sigma: float = 0.1
-    # Regularisers: the paper's normal term and its total-variation ablation.
-    lambda_normal: float = 1e7
-    lambda_tv: float = 1e2
-    boundary_threshold: float = 0.4
-    # The paper's reference solver: 100 steps of gradient descent, step 0.2 (TV: 0.05).
-    gd_steps: int = 100
-    gd_step_size: float = 0.2
-    gd_step_size_tv: float = 0.05
-    # optimistix solver tolerances and step budget; conjugate-gradient steps per Newton step.
-    solver_rtol: float = 1e-4
-    solver_atol: float = 1e-4
-    solver_max_steps: int = 100
-    solver_cg_steps: int = 10
-    # L-BFGS only: steps of its final solve in depth itself (well posed for implicit gradients).
-    solver_polish_steps: int = 10
     # Keyframe warping: occupancy of space no old voxel covers.
     unknown_occupancy: float = 0.01
     # Keyframe policy: a pixel is an inlier when its current depth projects inside the frame with
@@ -55,7 +43,7 @@ class FusionConfig:
     keyframe_inlier_fraction: float = 0.6
 
     def __post_init__(self):
-        for name in ("num_bins", "width", "height", "gd_steps", "solver_max_steps", "solver_cg_steps"):
+        for name in ("num_bins", "width", "height"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer):
                 raise ValueError(f"{name} must be an int, got {v!r}")
@@ -73,21 +61,14 @@ class FusionConfig:
             "photometric_temperature",
             "probability_floor",
             "kde_sigma",
-            "gd_step_size",
-            "gd_step_size_tv",
-            "solver_rtol",
-            "solver_atol",
         ):
             check_weight(getattr(self, name), name, positive=True)
-        for name in ("lambda_normal", "lambda_tv", "inlier_ssd"):
-            check_weight(getattr(self, name), name)
-        for name in ("gd_steps", "solver_max_steps", "solver_cg_steps", "solver_polish_steps"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("boundary_threshold", "keyframe_inlier_fraction"):
-            check_weight(getattr(self, name), name)
-            if getattr(self, name) > 1:
-                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        check_weight(self.inlier_ssd, "inlier_ssd")
+        check_weight(self.keyframe_inlier_fraction, "keyframe_inlier_fraction")
+        if self.keyframe_inlier_fraction > 1:
+            raise ValueError(
+                f"keyframe_inlier_fraction must be in [0, 1], got {self.keyframe_inlier_fraction}"
+            )
         check_weight(self.unknown_occupancy, "unknown_occupancy", positive=True)
         if not self.unknown_occupancy < 1.0:
             raise ValueError(f"unknown_occupancy must be in (0, 1), got {self.unknown_occupancy}")

@@ -56,16 +56,6 @@ def bilinear_taps(
     return BilinearTaps(index, u - u0, v - v0, valid, width)
 
 
-def bilinear_sample(
-    image: Float[ArrayLike, "H W C"], uv: Float[ArrayLike, "*shape 2"]
-) -> tuple[Float[Array, "*shape C"], Bool[Array, "*shape"]]:
-    """Bilinear lookup of ``image`` at ``uv`` (see ``bilinear_taps``); returns values and validity."""
-    h, w = image.shape[:2]
-    taps = bilinear_taps(uv[..., 0], uv[..., 1], h, w)
-    values = jnp.stack([taps.sample(image[..., c]) for c in range(image.shape[-1])], axis=-1)
-    return values, taps.valid
-
-
 def box_sum_3x3(x: Float[ArrayLike, "H W *rest"]) -> Float[Array, "H W *rest"]:
     """Sum over each pixel's 3x3 neighbourhood (zero padding), over the first two axes."""
     h, w = x.shape[:2]

@@ -4,10 +4,12 @@
     state = add_frame(state, image, pose, intrinsics, config)     # fuse one reference frame
     inlier_fraction(state, image, pose, intrinsics, config)       # keyframe policy input
     state = init_keyframe(..., previous=state, intrinsics=K)      # new keyframe: prior x warped volume
-    extract(state, intrinsics, config)                            # depth map
+    extract_depth(state.probabilities, intrinsics, config,        # depth map
+                  regulariser=NormalRegulariser.from_prior(state.prior))
 
 Poses are camera-to-world, as a ``jaxlie.SE3`` or a 4x4 matrix. Every function is jit-compiled (the
-config is static) and differentiable in the images, poses and prior.
+config is static) and differentiable in the images, poses and prior. The depth map of a keyframe is
+``extract_depth`` (``_extraction.py``) of its volume, with the regulariser built from its prior.
 """
 
 from __future__ import annotations
@@ -23,11 +25,11 @@ from ._calibration import (
     calibrated_prior,
     fuse_warped,
 )
-from ._camera import Intrinsics, as_pose, relative_pose
+from ._camera import Intrinsics, as_pose, check_intrinsics, relative_pose
 from ._checks import check_array
 from ._compile import jit
 from ._config import FusionConfig
-from ._extraction import Extraction, Init, Regulariser, Solver, argmax_depth, extract_depth
+from ._extraction import argmax_depth
 from ._fusion import fuse, fuse_log_likelihood
 from ._image import normalise_image
 from ._occupancy import warp_distribution
@@ -80,12 +82,6 @@ def _check_calibration(calibration) -> FusionCalibration | None:
     return calibration
 
 
-def _check_intrinsics(intrinsics, name: str = "intrinsics") -> Intrinsics:
-    if not isinstance(intrinsics, Intrinsics):
-        raise ValueError(f"{name}: need a fusion_jax.Intrinsics, got {type(intrinsics).__name__}")
-    return intrinsics
-
-
 @jit
 def _init_keyframe(image, pose, prior, config, previous, intrinsics, calibration):
     probabilities = prior.probabilities / jnp.sum(prior.probabilities, axis=-1, keepdims=True)
@@ -123,7 +119,7 @@ def init_keyframe(
         check_state(previous, config, "previous")
         if intrinsics is None:
             raise ValueError("intrinsics: needed to warp the previous keyframe's volume, got None")
-        _check_intrinsics(intrinsics)
+        check_intrinsics(intrinsics)
     calibration = _check_calibration(calibration)
     return _init_keyframe(image, pose, prior, config, previous, intrinsics, calibration)
 
@@ -163,7 +159,7 @@ def add_frame(
     weight w (n + 1)^-beta for the keyframe's n-th frame) replaces softmax(-SSD / T); None (the default)
     is the paper's likelihood with ``config.photometric_temperature``."""
     check_state(state, config)
-    _check_intrinsics(intrinsics)
+    check_intrinsics(intrinsics)
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
     calibration = _check_calibration(calibration)
@@ -193,7 +189,7 @@ def inlier_fraction(
     camera, with 3x3 SSD of normalised intensities below ``config.inlier_ssd``.
     """
     check_state(state, config)
-    _check_intrinsics(intrinsics)
+    check_intrinsics(intrinsics)
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
     return _inlier_fraction(state, _normalise(state.image), _normalise(image), pose, intrinsics, config)
@@ -204,38 +200,9 @@ def needs_new_keyframe(fraction, config: FusionConfig) -> bool:
     return bool(fraction < config.keyframe_inlier_fraction)
 
 
-@jit
-def _extract(state, intrinsics, config, regulariser, init, solver):
-    return extract_depth(
-        state.probabilities,
-        state.prior.normals,
-        state.prior.boundaries,
-        intrinsics,
-        config,
-        regulariser=regulariser,
-        init=init,
-        solver=solver,
-    )
-
-
-def extract(
-    state: KeyframeState,
-    intrinsics: Intrinsics,
-    config: FusionConfig,
-    regulariser: Regulariser = "normals",
-    init: Init = "argmax",
-    solver: Solver = "newton",
-) -> Extraction:
-    """The keyframe's depth map (see ``extract_depth``), regularised with the prior's normals/boundaries."""
-    check_state(state, config)
-    _check_intrinsics(intrinsics)
-    return _extract(state, intrinsics, config, regulariser, init, solver)
-
-
 __all__ = [
     "KeyframeState",
     "add_frame",
-    "extract",
     "inlier_fraction",
     "init_keyframe",
     "needs_new_keyframe",

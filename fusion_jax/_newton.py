@@ -80,7 +80,7 @@ class StencilNewtonDescent(optx.AbstractDescent):
         return -step_size * state.newton, state.result
 
 
-class StencilNewton(optx.AbstractQuasiNewton):
+class StencilQuasiNewton(optx.AbstractQuasiNewton):
     """Structured quasi-Newton for c(y) = sum_i phi_i(y_i) + r(y), y an H x W array (module docstring).
 
     Terminates when both the step and the change of the cost are below ``atol + rtol * |.|`` (optimistix's

@@ -16,8 +16,8 @@ class Prior(eqx.Module):
     probabilities: per-pixel distribution over the K depth bins (each ray sums to 1).
     normals: camera-frame unit surface normals, oriented towards the camera (n . X < 0 for a visible
         point X; a fronto-parallel wall has n = (0, 0, -1)).
-    boundaries: occlusion-boundary probability in [0, 1]; pixels above config.boundary_threshold get no
-        pairwise regularisation.
+    boundaries: occlusion-boundary probability in [0, 1]; pixels above the normal term's threshold
+        (``NormalRegulariser.threshold``, 0.4) get no pairwise regularisation.
     """
 
     probabilities: Float[Array, "H W K"]

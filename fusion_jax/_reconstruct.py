@@ -10,7 +10,7 @@ loop is the evaluation's keyframe policy without ground truth:
 
 A finished keyframe (one that fused at least one frame; a last keyframe with none is left out) gives
 
-    depth_i = ``extract`` of its volume (the regularised KDE minimum), metres in [min_depth, max_depth]
+    depth_i = ``extract_depth`` of its volume (the regularised KDE minimum), metres in [min_depth, max_depth]
     std_i   = sqrt(sum_k p_ik (d_k - mean_i)^2)  (``depth_std`` of the fused volume), metres
 
 Point cloud: each kept pixel X_w = T_wc (depth K^-1 [u, v, 1]) with the keyframe image's colour and
@@ -22,6 +22,7 @@ measurement). The cloud is the union of every keyframe's points (no merging of o
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Sequence
 
 import jax.numpy as jnp
@@ -31,13 +32,17 @@ from tqdm import tqdm
 
 from ._camera import Intrinsics
 from ._config import FusionConfig
-from ._extraction import Init, Regulariser, Solver
-from ._mapper import add_frame, extract, init_keyframe, inlier_fraction, needs_new_keyframe
+from ._extraction import DEFAULT_SOLVER, Init, extract_depth
+from ._mapper import add_frame, init_keyframe, inlier_fraction, needs_new_keyframe
 from ._prior import Prior
+from ._regularisers import AbstractRegulariser, NormalRegulariser
+from ._solvers import AbstractExtractionSolver
 from ._uncertainty import depth_std
 
 # (image, its intrinsics) -> Prior; a network with a canonical focal length needs the intrinsics.
 PriorFn = Callable[[Float[np.ndarray, "H W 3"], Intrinsics], Prior]
+# A keyframe's regulariser: the same for every keyframe, or made from each keyframe's prior.
+RegulariserSpec = AbstractRegulariser | Callable[[Prior], AbstractRegulariser]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,21 +66,20 @@ class Reconstruction:
     prior: str
 
 
-def shipped_network_prior(config: FusionConfig | None = None) -> tuple[PriorFn, FusionConfig]:
-    """The shipped network as a prior function, and ``config`` (default: FusionConfig()) with its λ.
+def shipped_network_prior(config: FusionConfig | None = None) -> tuple[PriorFn, FusionConfig, float]:
+    """The shipped network as a prior function, ``config`` (default: FusionConfig()) and its λ.
 
-    The normal-term weight calibrated for the network (``python -m train.calibrate``) replaces the
-    config's when ``config`` is None; a given config is kept as it is, but must share its bins.
+    λ is the normal-term weight calibrated for the network (``python -m train.calibrate``, stored in the
+    checkpoint's metadata), the paper's 1e7 when the checkpoint has none. ``config`` must share the
+    network's bins.
     """
     from .network import PriorNetwork
 
     net = PriorNetwork.from_checkpoint()
-    if config is None:
-        config = FusionConfig()
-        if "lambda_normal" in net.metadata:
-            config = dataclasses.replace(config, lambda_normal=float(net.metadata["lambda_normal"]))
+    config = FusionConfig() if config is None else config
     net.check_config(config)
-    return net.predict, config
+    weight = float(net.metadata.get("lambda_normal", NormalRegulariser.paper_weight))
+    return net.predict, config, weight
 
 
 def _poses(poses, n: int) -> np.ndarray:
@@ -92,24 +96,31 @@ def reconstruct(
     prior: PriorFn | None = None,
     config: FusionConfig | None = None,
     *,
-    regulariser: Regulariser = "normals",
+    regulariser: RegulariserSpec | None = None,
     init: Init = "argmax",
-    solver: Solver = "newton",
+    solver: AbstractExtractionSolver = DEFAULT_SOLVER,
     progress: bool = False,
 ) -> Reconstruction:
     """Keyframe depth and std maps of N posed images (see the module docstring).
 
     images: (N, H, W, 3) float RGB in [0, 1] (or a list of (H, W, 3)) at ``config``'s resolution;
     poses: (N, 4, 4) camera-to-world; intrinsics: of those images; prior: (image, intrinsics) -> ``Prior``
-    (None: the shipped network, see ``shipped_network_prior``); config: None is FusionConfig() (with the
-    network's calibrated λ when ``prior`` is None). ``regulariser`` / ``init`` / ``solver`` go to
-    ``extract``. Needs at least 2 images.
+    (None: the shipped network, see ``shipped_network_prior``); config: None is FusionConfig().
+    regulariser: an ``AbstractRegulariser`` for every keyframe (e.g. ``TVRegulariser()``) or a function
+    of each keyframe's ``Prior`` (e.g. ``functools.partial(NormalRegulariser.from_prior, weight=10.0)``);
+    None is the normal term on each keyframe's prior, with the network's calibrated λ when ``prior`` is
+    None and the paper's 1e7 otherwise. ``regulariser`` / ``init`` / ``solver`` go to ``extract_depth``.
+    Needs at least 2 images.
     """
     name = "custom"
+    weight = None
     if prior is None:
-        prior, config = shipped_network_prior(config)
+        prior, config, weight = shipped_network_prior(config)
         name = "network"
     config = FusionConfig() if config is None else config
+    if regulariser is None:
+        kwargs = {} if weight is None else {"weight": weight}
+        regulariser = functools.partial(NormalRegulariser.from_prior, **kwargs)
     n = len(images)
     if n < 2:
         raise ValueError(f"images: need at least 2, got {n}")
@@ -118,7 +129,8 @@ def reconstruct(
     state, index = None, 0
 
     def finish():
-        e = extract(state, intrinsics, config, regulariser, init, solver)
+        reg = regulariser if isinstance(regulariser, AbstractRegulariser) else regulariser(state.prior)
+        e = extract_depth(state.probabilities, intrinsics, config, regulariser=reg, solver=solver, init=init)
         keyframes.append(
             KeyframeDepth(
                 index=index,

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import re
 import sys
@@ -28,6 +29,7 @@ from ._camera import Intrinsics
 from ._config import FusionConfig
 from ._prior import uniform_prior
 from ._reconstruct import keep_mask, point_cloud, reconstruct, shipped_network_prior
+from ._regularisers import NormalRegulariser, TVRegulariser
 from .data import POSE_FORMATS, DataError, atomic_dir, load_posed_images
 from .data._ply import write_ply
 
@@ -222,11 +224,13 @@ def run_reconstruct(args) -> int:
         from .network import CheckpointError
 
         try:
-            prior, config = shipped_network_prior(None)
+            prior, config, weight = shipped_network_prior(None)
         except CheckpointError as e:
             raise DataError(str(e)) from None
         config = dataclasses.replace(config, width=width, height=height)
+        # The normal term on each keyframe's predicted normals, with the network's calibrated weight.
         regulariser, init = "normals", "argmax"
+        make_regulariser = functools.partial(NormalRegulariser.from_prior, weight=weight)
     else:
         uniform = uniform_prior(config)
 
@@ -235,13 +239,15 @@ def run_reconstruct(args) -> int:
 
         # Uniform normals carry no information: TV from the expected depth (as photometric-only).
         regulariser, init = "tv", "expected"
+        make_regulariser = TVRegulariser()
+        weight = float(make_regulariser.weight)
     result = reconstruct(
         posed.images,
         posed.poses,
         posed.intrinsics,
         prior,
         config,
-        regulariser=regulariser,
+        regulariser=make_regulariser,
         init=init,
         progress=not args.no_progress,
     )
@@ -274,6 +280,7 @@ def run_reconstruct(args) -> int:
         "settings": {
             "prior": args.prior,
             "regulariser": regulariser,
+            "regulariser_weight": weight,
             "init": init,
             "max_std_m": args.max_std,
             "confidence": "1 / (1 + std_m)",

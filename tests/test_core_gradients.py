@@ -1,7 +1,7 @@
 """Research use: jax.grad through the depth extraction, checked against finite differences, and every
 public entry point under an outer jax.jit / jax.vmap / jax.grad with closed-over constants.
 
-The solvers and regularisers are those the library offers (``typing.get_args`` of its Literals). The
+The solvers and regularisers are those the library offers (``fj.SOLVERS`` and ``fj.REGULARISERS``). The
 gradients need a well-posed optimum: each ray is a discretised Gaussian in depth, near enough (0.4-0.9 m,
 where the bins are closer than the KDE bandwidth) that its KDE is unimodal, so a small change of the
 volume moves the optimum smoothly. Solver tolerances are tightened so that the finite differences
@@ -14,7 +14,7 @@ The matrix of cases is compile-bound, so the images are tiny (8x6) with 24 bins 
 
 from __future__ import annotations
 
-import typing
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -22,23 +22,12 @@ import numpy as np
 import pytest
 
 import fusion_jax as fj
-from fusion_jax._extraction import Regulariser, Solver
 
-SOLVERS = typing.get_args(Solver)
-REGULARISERS = typing.get_args(Regulariser)
 H, W = 6, 8
-CFG = fj.FusionConfig(
-    width=W,
-    height=H,
-    num_bins=24,
-    min_depth=0.3,
-    max_depth=1.5,
-    solver_rtol=1e-7,
-    solver_atol=1e-7,
-    solver_max_steps=300,
-    lambda_normal=1e3,
-    lambda_tv=1e-2,
-)
+CFG = fj.FusionConfig(width=W, height=H, num_bins=24, min_depth=0.3, max_depth=1.5)
+# Every solver's settings that it has (tight tolerances), and each regulariser's weight.
+SOLVER_SETTINGS = {"rtol": 1e-7, "atol": 1e-7, "max_steps": 300}
+WEIGHT = {fj.NormalRegulariser: 1e3, fj.TVRegulariser: 1e-2}
 F = 7.0
 K = fj.Intrinsics(F, F, (W - 1) / 2, (H - 1) / 2)
 _RNG = np.random.default_rng(0)
@@ -46,6 +35,27 @@ PATTERN = jnp.asarray(_RNG.uniform(-1, 1, (H, W)).astype(np.float32))
 WEIGHTS = jnp.asarray(_RNG.uniform(0, 1, (H, W)).astype(np.float32))
 _U = fj.uniform_prior(CFG)
 NORMALS, BOUNDARIES = _U.normals, _U.boundaries
+
+
+def make_solver(cls):
+    fields = {f.name for f in dataclasses.fields(cls)}
+    return cls(**{k: v for k, v in SOLVER_SETTINGS.items() if k in fields})
+
+
+def make_regulariser(cls, prior=_U):
+    return cls.from_prior(prior, **({"weight": WEIGHT[cls]} if cls in WEIGHT else {}))
+
+
+def extract(state, solver=fj.StencilNewton, regulariser=fj.NormalRegulariser, init="argmax"):
+    """The extraction of a keyframe state, regularised with its prior (the normal term by default)."""
+    return fj.extract_depth(
+        state.probabilities,
+        K,
+        CFG,
+        regulariser=make_regulariser(regulariser, state.prior),
+        solver=make_solver(solver),
+        init=init,
+    )
 
 
 def volume_logits(a):
@@ -68,20 +78,24 @@ def _fd_check(f, a, eps, *, rel=0.05, abs_=1e-4, min_fd=1e-3):
     assert g == pytest.approx(fd, rel=rel, abs=abs_), (g, fd)
 
 
-@pytest.mark.parametrize("regulariser", REGULARISERS)
-@pytest.mark.parametrize("solver", SOLVERS)
+def _unconverged(solver) -> bool:
+    """The solvers whose result depends on where they start (a fixed step count, or none)."""
+    return solver in (fj.PaperGD, fj.NoSolver)
+
+
+@pytest.mark.parametrize("regulariser", fj.REGULARISERS, ids=lambda c: c.__name__)
+@pytest.mark.parametrize("solver", fj.SOLVERS, ids=lambda c: c.__name__)
 def test_grad_through_extraction_matches_finite_differences(solver, regulariser):
     # gd stops after a fixed number of steps, so its result depends on the start: the expected depth
     # (smooth in a; the argmax start jumps between bins). The converged solvers start at the argmax.
-    init = "expected" if solver in ("gd", "none") else "argmax"
+    init = "expected" if _unconverged(solver) else "argmax"
+    reg, sol = make_regulariser(regulariser), make_solver(solver)
 
     def loss(a):
-        e = fj.extract_depth(
-            volume(a), NORMALS, BOUNDARIES, K, CFG, regulariser=regulariser, solver=solver, init=init
-        )
+        e = fj.extract_depth(volume(a), K, CFG, regulariser=reg, solver=sol, init=init)
         return jnp.sum(WEIGHTS * e.depth) / (H * W)
 
-    _fd_check(loss, 0.3, 0.01 if solver in ("gd", "none") else 0.05)
+    _fd_check(loss, 0.3, 0.01 if _unconverged(solver) else 0.05)
 
 
 def test_grad_at_the_paper_weight_and_default_solver():
@@ -95,7 +109,7 @@ def test_grad_at_the_paper_weight_and_default_solver():
     def f(a):
         d = fj.bin_depths(cfg)
         p = jax.nn.softmax(-((d - (1.5 + 0.2 * a * pattern)[..., None]) ** 2) / (2 * 0.2**2), axis=-1)
-        return jnp.mean(fj.extract_depth(p, u.normals, u.boundaries, k, cfg).depth)
+        return jnp.mean(fj.extract_depth(p, k, cfg, regulariser=fj.NormalRegulariser.from_prior(u)).depth)
 
     g = jax.jit(jax.grad(f))(0.3)
     assert np.isfinite(float(g)) and float(g) != 0.0
@@ -121,7 +135,7 @@ def test_grad_wrt_pose_and_prior_logits_through_mapper_and_extract():
         prior = fj.Prior(jax.nn.softmax(scale * logits, axis=-1), NORMALS, BOUNDARIES)
         state = fj.init_keyframe(keyframe, np.eye(4), prior, CFG)
         state = fj.add_frame(state, reference, jnp.asarray(pose).at[0, 3].set(tx), K, CFG)
-        return jnp.sum(WEIGHTS * fj.extract(state, K, CFG).depth) / (H * W)
+        return jnp.sum(WEIGHTS * extract(state).depth) / (H * W)
 
     tx, scale = float(pose[0, 3]), 1.0
     value_and_grad = jax.jit(jax.value_and_grad(f, argnums=(0, 1)))
@@ -155,7 +169,7 @@ def test_grad_wrt_network_parameters_through_extract():
         p = jax.nn.softmax(base + out["logits"][0], axis=-1)
         n, b = out["normals"][0], jax.nn.sigmoid(out["boundary_logits"][0])
         state = fj.init_keyframe(image[0], np.eye(4), fj.Prior(p, n, b), CFG)
-        return jnp.sum(WEIGHTS * fj.extract(state, K, CFG).depth) / (H * W)
+        return jnp.sum(WEIGHTS * extract(state).depth) / (H * W)
 
     _fd_check(f, 0.0, 0.01, rel=0.1, abs_=1e-5, min_fd=1e-5)
 
@@ -170,22 +184,19 @@ def fused_state():
     return fj.add_frame(fj.init_keyframe(keyframe, np.eye(4), prior, CFG), reference, pose, K, CFG)
 
 
-@pytest.mark.parametrize("regulariser", REGULARISERS)
-@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("regulariser", fj.REGULARISERS, ids=lambda c: c.__name__)
+@pytest.mark.parametrize("solver", fj.SOLVERS, ids=lambda c: c.__name__)
 def test_extract_eager_jit_and_vmap_agree(fused_state, solver, regulariser):
     """The same extraction eagerly, inside an outer jax.jit whose only inputs are closed-over constants
     (the case where a per-argument "am I traced?" test picked the wrong compilation), and under vmap
     (under that same outer jit: one compilation for both)."""
-    eager = np.asarray(fj.extract(fused_state, K, CFG, regulariser, "argmax", solver).depth)
+    eager = np.asarray(extract(fused_state, solver, regulariser).depth)
     probs = jnp.stack([fused_state.probabilities] * 2)
+    reg, sol = make_regulariser(regulariser), make_solver(solver)
 
     def outer():
-        closed_over = fj.extract(fused_state, K, CFG, regulariser, "argmax", solver).depth
-        batched = jax.vmap(
-            lambda p: (
-                fj.extract_depth(p, NORMALS, BOUNDARIES, K, CFG, regulariser=regulariser, solver=solver).depth
-            )
-        )(probs)
+        closed_over = extract(fused_state, solver, regulariser).depth
+        batched = jax.vmap(lambda p: fj.extract_depth(p, K, CFG, regulariser=reg, solver=sol).depth)(probs)
         return closed_over, batched
 
     jitted, batched = jax.jit(outer)()
@@ -219,3 +230,29 @@ def test_mapper_entry_points_under_transformations(mode):
         assert np.isfinite(float(g))
         return
     np.testing.assert_allclose([float(v) for v in got], want, rtol=1e-4)
+
+
+def test_a_sweep_over_the_weight_compiles_once(monkeypatch):
+    """The regulariser's weight is an array leaf: a sweep over lambda (as train.calibrate's) traces the
+    extraction once. Counted at trace time through a function the traced code calls."""
+    import fusion_jax._extraction as extraction
+
+    traces = []
+    initial_depth = extraction.initial_depth
+
+    def counting(*args):
+        traces.append(1)
+        return initial_depth(*args)
+
+    monkeypatch.setattr(extraction, "initial_depth", counting)
+    cfg = fj.FusionConfig(width=W, height=H, num_bins=24, min_depth=0.3, max_depth=1.5, kde_sigma=0.11)
+    depths = [
+        np.asarray(
+            fj.extract_depth(
+                volume(0.3), K, cfg, regulariser=fj.NormalRegulariser.from_prior(_U, weight=lam)
+            ).depth
+        )
+        for lam in (1e1, 1e2, 1e3, 1e4)
+    ]
+    assert len(traces) == 1  # a config of its own: traced here, once
+    assert not np.allclose(depths[0], depths[-1])  # the weight did change the result

@@ -1,7 +1,5 @@
 """Analytic scenes: planes seen from known poses, depth extraction, gradients, bad input."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import jaxlie
@@ -63,15 +61,33 @@ def l1_rel(d, truth):
     return float(jnp.mean(jnp.abs(d - truth) / truth))
 
 
+SOLVERS = {
+    "newton": fj.StencilNewton(),
+    "lbfgs": fj.HierarchicalLBFGS(),
+    "gd": fj.PaperGD(),
+    "none": fj.NoSolver(),
+}
+
+
+def extract(state, k, cfg, regulariser="normals", init="argmax", solver="newton"):
+    reg = {
+        "none": fj.NoRegulariser(),
+        "tv": fj.TVRegulariser(),
+        "normals": fj.NormalRegulariser.from_prior(state.prior),
+    }[regulariser]
+    solver = SOLVERS.get(solver, solver)
+    return fj.extract_depth(state.probabilities, k, cfg, regulariser=reg, solver=solver, init=init)
+
+
 @pytest.mark.parametrize("solver", ["newton", "lbfgs"])
 def test_extraction_with_normals_beats_argmax_and_gd(tilted, solver):
     cfg, k, truth, state = tilted
-    none = fj.extract(state, k, cfg, "normals", "argmax", "none")
-    gd = fj.extract(state, k, cfg, "normals", "argmax", "gd")
-    opt = fj.extract(state, k, cfg, "normals", "argmax", solver)
+    none = extract(state, k, cfg, "normals", "argmax", "none")
+    gd = extract(state, k, cfg, "normals", "argmax", "gd")
+    opt = extract(state, k, cfg, "normals", "argmax", solver)
     assert l1_rel(opt.depth, truth) < 0.5 * l1_rel(none.depth, truth)
     assert float(opt.cost) <= float(gd.cost) <= float(none.cost)
-    assert 0 < int(opt.steps) <= cfg.solver_max_steps + cfg.solver_polish_steps
+    assert 0 < int(opt.steps) <= SOLVERS["lbfgs"].max_steps + SOLVERS["lbfgs"].polish_steps
     # The other regularisers from both starts; the two solvers split the four (regulariser, init) pairs
     # between them, so each pair is covered and each test compiles half of them.
     pairs = {
@@ -79,27 +95,27 @@ def test_extraction_with_normals_beats_argmax_and_gd(tilted, solver):
         "lbfgs": (("none", "expected"), ("tv", "argmax")),
     }
     for regulariser, init in pairs[solver]:
-        e = fj.extract(state, k, cfg, regulariser, init, solver)
-        ref = fj.extract(state, k, cfg, regulariser, init, "gd")
+        e = extract(state, k, cfg, regulariser, init, solver)
+        ref = extract(state, k, cfg, regulariser, init, "gd")
         assert np.all(np.isfinite(np.asarray(e.depth)))
         assert float(e.cost) <= float(ref.cost) + 1e-3 * abs(float(ref.cost))
 
 
 def test_newton_reaches_a_lower_cost_than_lbfgs_in_fewer_steps(tilted):
     cfg, k, truth, state = tilted
-    newton = fj.extract(state, k, cfg, "normals", "argmax", "newton")
-    lbfgs = fj.extract(state, k, cfg, "normals", "argmax", "lbfgs")
+    newton = extract(state, k, cfg, "normals", "argmax", "newton")
+    lbfgs = extract(state, k, cfg, "normals", "argmax", "lbfgs")
     assert float(newton.cost) <= float(lbfgs.cost) + 1e-4 * abs(float(lbfgs.cost))
     assert int(newton.steps) < int(lbfgs.steps)
     # Converged: the same problem solved with a 10x tighter tolerance moves the depth by < 0.1 %.
-    tight = fj.extract(state, k, dataclasses.replace(cfg, solver_rtol=1e-5, solver_atol=1e-5), "normals")
+    tight = extract(state, k, cfg, "normals", solver=fj.StencilNewton(rtol=1e-5, atol=1e-5))
     assert l1_rel(newton.depth, tight.depth) < 1e-3
 
 
 def test_smoothing_only_moves_depth_off_the_bin_grid(tilted):
     cfg, k, truth, state = tilted
-    none = fj.extract(state, k, cfg, "none", "argmax", "none")
-    smooth = fj.extract(state, k, cfg, "none", "argmax", "newton")
+    none = extract(state, k, cfg, "none", "argmax", "none")
+    smooth = extract(state, k, cfg, "none", "argmax", "newton")
     assert float(smooth.cost) < float(none.cost)
     assert l1_rel(smooth.depth, truth) < l1_rel(none.depth, truth)
 
@@ -174,7 +190,7 @@ def test_bad_input_names_the_argument():
     ):
         fj.init_keyframe(img, np.eye(4), prior, small_config(16, 12, num_bins=32))
     with pytest.raises((ValueError, TypeError), match="regulariser"):
-        fj.extract(state, k, cfg, "l2")
+        fj.extract_depth(state.probabilities, k, cfg, regulariser="l2")
     with pytest.raises(ValueError, match="min_depth"):
         fj.FusionConfig(min_depth=5.0, max_depth=1.0)
     with pytest.raises(ValueError, match="Intrinsics.fx must be a scalar"):

@@ -72,9 +72,9 @@ def normal_problem(h=48, w=64, lam=1e7):
     normals = np.tile(np.array([0.3, 0.2, -1.0]) / np.linalg.norm([0.3, 0.2, -1.0]), (h, w, 1))
     normals = normals + 0.05 * rng.normal(size=normals.shape)
     boundaries = (rng.uniform(size=(h, w)) > 0.97).astype(np.float32)
-    hess = fj.normal_cost_hessian(
-        jnp.asarray(normals, jnp.float32), jnp.asarray(boundaries), k.rays(h, w), cfg
-    )
+    hess = fj.NormalRegulariser(
+        jnp.asarray(normals, jnp.float32), jnp.asarray(boundaries), weight=1.0
+    ).unweighted_hessian(k.rays(h, w))
     centre = 1.0 / cfg.kde_sigma**2 + lam * hess.centre
     return fj.Stencil(centre, lam * hess.right, lam * hess.down)
 
@@ -108,27 +108,26 @@ def test_multigrid_cg_solves_the_ill_conditioned_normal_system():
 
 def test_normal_cost_hessian_matches_autodiff():
     h, w = 6, 7
-    cfg = small_config(w, h)
     rng = np.random.default_rng(6)
     normals = jnp.asarray(rng.normal(size=(h, w, 3)), jnp.float32)
     boundaries = jnp.asarray(rng.uniform(size=(h, w)), jnp.float32)
     rays = intrinsics_for(w, h).rays(h, w)
-    dense = jax.hessian(lambda d: fj.normal_cost(d.reshape(h, w), normals, boundaries, rays, cfg))(
-        jnp.ones(h * w)
-    )
-    stencil = fj.normal_cost_hessian(normals, boundaries, rays, cfg).as_matrix()
+    regulariser = fj.NormalRegulariser(normals, boundaries, weight=1.0)
+    dense = jax.hessian(lambda d: regulariser.unweighted_cost(d.reshape(h, w), rays))(jnp.ones(h * w))
+    stencil = regulariser.unweighted_hessian(rays).as_matrix()
     np.testing.assert_allclose(np.asarray(stencil), np.asarray(dense), rtol=1e-4, atol=1e-4)
 
 
 def test_tv_majoriser_is_tangent_and_above_the_cost():
     rng = np.random.default_rng(7)
     d = jnp.asarray(rng.uniform(1.0, 2.0, (8, 9)), jnp.float32).at[:, 4:].add(0.5)
-    s = fj.tv_cost_majoriser(d)
-    g = jax.grad(fj.tv_cost)(d)
+    tv = fj.TVRegulariser(1.0)
+    s = tv.hessian(d, None)
+    g = tv.gradient(d, None)
     for scale in (1e-3, 1e-2, 0.3):
         delta = jnp.asarray(rng.normal(size=d.shape) * scale, jnp.float32)
-        bound = fj.tv_cost(d) + jnp.sum(g * delta) + 0.5 * jnp.sum(delta * s.mv(delta))
-        assert float(fj.tv_cost(d + delta)) <= float(bound) + 1e-4
+        bound = tv.cost(d, None) + jnp.sum(g * delta) + 0.5 * jnp.sum(delta * s.mv(delta))
+        assert float(tv.cost(d + delta, None)) <= float(bound) + 1e-4
     assert np.linalg.eigvalsh(np.asarray(s.as_matrix())).min() > -1e-3
 
 
@@ -167,7 +166,7 @@ def test_stencil_newton_finds_the_minimum_of_a_separable_plus_quadratic_cost(sha
         r = y - target
         return jnp.sum(0.25 * r**4 + 0.5 * r**2) + 0.5 * jnp.sum(y * a.mv(y))
 
-    solver = fj.StencilNewton(1e-6, 1e-6, _Laplacian(a), curvature_bounds=(1.0, 100.0))
+    solver = fj.StencilQuasiNewton(1e-6, 1e-6, _Laplacian(a), curvature_bounds=(1.0, 100.0))
     sol = optx.minimise(cost, solver, jnp.zeros(shape), max_steps=50, throw=False)
     grad = jax.grad(cost)(sol.value, None)
     assert float(jnp.abs(grad).max()) < 1e-3 * float(jnp.abs(jax.grad(cost)(jnp.zeros(shape), None)).max())
@@ -182,10 +181,10 @@ def test_extraction_cost_gradient_matches_finite_differences():
     normals = jnp.tile(jnp.array([0.0, 0.0, -1.0]), (9, 12, 1))
 
     def cost(x):
-        return fj.extract_depth(jax.nn.softmax(x, -1), normals, jnp.zeros((9, 12)), k, cfg).cost
+        regulariser = fj.NormalRegulariser(normals, jnp.zeros((9, 12)))
+        return fj.extract_depth(jax.nn.softmax(x, -1), k, cfg, regulariser=regulariser).cost
 
-    # One compiled value_and_grad for the gradient and every difference quotient (extract_depth itself
-    # is not jitted: called eagerly, each call would trace and compile its solve anew).
+    # One compiled value_and_grad for the gradient and every difference quotient.
     value_and_grad = jax.jit(jax.value_and_grad(cost))
     grad = value_and_grad(logits)[1]
     for i in [(4, 6, 3), (2, 9, 17), (7, 1, 30)]:

@@ -6,6 +6,7 @@ numerics themselves keep a volume a distribution (a NaN pixel is left out of the
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jaxlie
@@ -96,8 +97,31 @@ BAD_CALLS = {
         "state: its volume is (12, 16, 64)",
     ),
     "extract with another config": (
-        lambda s: fj.extract(s, K, fj.FusionConfig(width=32, height=24)),
-        "but the config is for (24, 32, 64)",
+        lambda s: fj.extract_depth(
+            s.probabilities, K, fj.FusionConfig(width=32, height=24), regulariser=fj.NoRegulariser()
+        ),
+        "probabilities: got shape (12, 16, 64), need (24, 32, 64)",
+    ),
+    "regulariser of another shape": (
+        lambda s: fj.extract_depth(
+            s.probabilities,
+            K,
+            CFG,
+            regulariser=fj.NormalRegulariser(np.zeros((12, 15, 3)), np.zeros((12, 15))),
+        ),
+        "regulariser.normals: got shape (12, 15, 3), need (12, 16, 3)",
+    ),
+    "regulariser NaN normals": (
+        lambda s: fj.NormalRegulariser(_with(UNIFORM.normals, (1, 1, 0), np.nan), UNIFORM.boundaries),
+        "normals: contains non-finite",
+    ),
+    "regulariser not a regulariser": (
+        lambda s: fj.extract_depth(s.probabilities, K, CFG, regulariser="normals"),
+        "regulariser",
+    ),
+    "solver not a solver": (
+        lambda s: fj.extract_depth(s.probabilities, K, CFG, regulariser=fj.NoRegulariser(), solver="gd"),
+        "solver",
     ),
     "previous of another config": (
         lambda s: fj.init_keyframe(
@@ -112,7 +136,10 @@ BAD_CALLS = {
     ),
     "extract_depth NaN volume": (
         lambda s: fj.extract_depth(
-            _with(s.probabilities, (0, 0, 0), np.nan), UNIFORM.normals, UNIFORM.boundaries, K, CFG
+            _with(s.probabilities, (0, 0, 0), np.nan),
+            K,
+            CFG,
+            regulariser=fj.NormalRegulariser.from_prior(UNIFORM),
         ),
         "probabilities: contains non-finite",
     ),
@@ -136,25 +163,52 @@ def test_bad_input_is_one_value_error_naming_it(case, state):
 @pytest.mark.parametrize(
     "field, value",
     [
-        ("lambda_normal", float("nan")),
-        ("lambda_normal", -1.0),
-        ("lambda_tv", float("inf")),
         ("kde_sigma", 0.0),
         ("photometric_temperature", float("nan")),
         ("probability_floor", -1e-12),
-        ("boundary_threshold", 1.5),
         ("keyframe_inlier_fraction", -0.1),
         ("inlier_ssd", float("nan")),
-        ("solver_rtol", 0.0),
         ("num_bins", 64.0),
-        ("gd_steps", -1),
-        ("lambda_normal", True),
     ],
 )
 def test_config_weights_must_be_finite_and_non_negative(field, value):
     # A wrong type may be refused by the suite's runtime type checking (beartype) before our own check.
     with pytest.raises((ValueError, TypeError), match=field):
         fj.FusionConfig(**{field: value})
+
+
+@pytest.mark.parametrize(
+    "make, field",
+    [
+        (lambda: fj.NormalRegulariser(UNIFORM.normals, UNIFORM.boundaries, weight=float("nan")), "weight"),
+        (lambda: fj.NormalRegulariser(UNIFORM.normals, UNIFORM.boundaries, weight=-1.0), "weight"),
+        (lambda: fj.NormalRegulariser(UNIFORM.normals, UNIFORM.boundaries, weight=True), "weight"),
+        (lambda: fj.NormalRegulariser(UNIFORM.normals, UNIFORM.boundaries, threshold=1.5), "threshold"),
+        (lambda: fj.TVRegulariser(float("inf")), "weight"),
+        (lambda: fj.TVRegulariser(np.ones(2)), "weight"),
+        (lambda: fj.StencilNewton(rtol=0.0), "rtol"),
+        (lambda: fj.StencilNewton(max_steps=-1), "max_steps"),
+        (lambda: fj.HierarchicalLBFGS(polish_steps=2.0), "polish_steps"),
+        (lambda: fj.PaperGD(steps=-1), "steps"),
+        (lambda: fj.PaperGD(step=float("nan")), "step"),
+    ],
+)
+def test_extraction_weights_and_budgets_are_checked(make, field):
+    """The regularisers' weights and the solvers' tolerances and budgets: one ValueError naming the field."""
+    # A wrong type may be refused first by the suite's runtime type checking (a multi-line TypeError).
+    with pytest.raises((ValueError, TypeError), match=field) as e:
+        make()
+    if isinstance(e.value, ValueError):
+        assert "\n" not in str(e.value)
+
+
+def test_traced_weights_are_not_checked_and_stay_leaves():
+    """Under jit and vmap a weight is a tracer (its value cannot be checked); it stays an array leaf."""
+    w = jax.jit(lambda lam: fj.TVRegulariser(lam).weight)(5.0)
+    assert float(w) == 5.0
+    costs = jax.vmap(lambda lam: fj.TVRegulariser(lam).cost(jnp.ones((3, 4)), None))(jnp.arange(3.0))
+    assert costs.shape == (3,)
+    assert eqx.is_array(fj.NormalRegulariser.from_prior(UNIFORM, weight=10.0).weight)
 
 
 def test_rigid_pose_tolerance_admits_rounded_poses(state):

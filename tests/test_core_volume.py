@@ -130,18 +130,20 @@ def test_warp_of_a_plane_moves_its_depth_consistently():
 
 
 def test_normal_term_zero_on_plane_with_matching_normals():
-    cfg = small_config(32, 24)
     k = intrinsics_for(32, 24)
     plane = Plane([0.3, -0.2, -1.0], -2.5)
     _, depth, normals = plane.render(np.eye(4), k, 24, 32)
     rays = k.rays(24, 32)
-    cost = fj.normal_cost(jnp.asarray(depth), jnp.asarray(normals), jnp.zeros((24, 32)), rays, cfg)
-    assert float(cost) < 1e-9
+
+    def normal_cost(depth, boundaries):
+        return fj.NormalRegulariser(jnp.asarray(normals), boundaries, weight=1.0).cost(depth, rays)
+
+    assert float(normal_cost(jnp.asarray(depth), jnp.zeros((24, 32)))) < 1e-9
     bumped = jnp.asarray(depth).at[10, 10].add(0.05)
-    assert float(fj.normal_cost(bumped, jnp.asarray(normals), jnp.zeros((24, 32)), rays, cfg)) > 1e-4
+    assert float(normal_cost(bumped, jnp.zeros((24, 32)))) > 1e-4
     # ... and the boundary mask removes exactly the terms of masked pixels.
     b = jnp.zeros((24, 32)).at[10, 10].set(1.0).at[9, 10].set(1.0).at[10, 9].set(1.0)
-    assert float(fj.normal_cost(bumped, jnp.asarray(normals), b, rays, cfg)) < 1e-9
+    assert float(normal_cost(bumped, b)) < 1e-9
 
 
 @pytest.mark.parametrize("sharpness", [0.5, 5.0, 50.0])

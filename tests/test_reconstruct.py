@@ -4,6 +4,7 @@ and a few real HoloLens frames."""
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
@@ -92,7 +93,13 @@ def test_library_reconstruct_and_point_cloud_on_a_plane():
     arrays = np.stack([fit.color(i.astype(np.float32) / 255) for i in images])
     uniform = fj.uniform_prior(SMALL)
     result = fj.reconstruct(
-        list(arrays), poses, k, lambda image, intrinsics: uniform, SMALL, regulariser="tv", init="expected"
+        list(arrays),
+        poses,
+        k,
+        lambda image, intrinsics: uniform,
+        SMALL,
+        regulariser=fj.TVRegulariser(),
+        init="expected",
     )
     assert result.frames == N and result.keyframes and result.keyframes[0].index == 0
     kf = result.keyframes[0]
@@ -114,8 +121,9 @@ def test_shipped_network_at_small_size():
     images, poses = rendered()
     fit = Fit.centre_crop(*SOURCE, SMALL.width, SMALL.height)
     arrays = np.stack([fit.color(i.astype(np.float32) / 255) for i in images[:3]])
-    config = fj.FusionConfig(width=64, height=48, lambda_normal=100.0)  # the network's calibrated λ
-    result = fj.reconstruct(arrays, poses[:3], fitted_k(), None, config)
+    config = fj.FusionConfig(width=64, height=48)
+    normals = functools.partial(fj.NormalRegulariser.from_prior, weight=100.0)  # a calibrated λ
+    result = fj.reconstruct(arrays, poses[:3], fitted_k(), None, config, regulariser=normals)
     assert result.prior == "network" and result.config == config
     kf = result.keyframes[0]
     assert np.all((kf.depth >= config.min_depth) & (kf.depth <= config.max_depth))

@@ -1,0 +1,327 @@
+"""The solvers of the depth extraction: minimise c(d) = c_f(d) + lambda c_reg(d) over the depth map.
+
+    c_f(d) = -sum_i log f_i(d_i)            (the KDE of each pixel's fused distribution)
+
+Each solver is an ``AbstractExtractionSolver``: its tolerances and step budgets are its (static) fields,
+and ``solve(cost, depth0)`` minimises an ``ExtractionCost`` from ``depth0``.
+
+- ``StencilNewton`` (the default): ``StencilQuasiNewton`` (``_newton.py``), an optimistix quasi-Newton
+  solver. BFGS would keep a dense N x N inverse Hessian, 49,152^2 floats = 9.7 GB at 256x192; L-BFGS
+  and NonlinearCG are matrix free but see the Hessian only through gradients, and the normal term
+  (lambda = 1e7) makes it as ill-conditioned as a 2D Laplacian: L-BFGS is still 20x above the minimum
+  after 110 steps. The Hessian's structure is known: the KDE term is per pixel, each regulariser couples
+  only right and lower neighbours (a 5-point stencil, exact for c_n, the half-quadratic majoriser for
+  c_tv). The solver takes the regulariser's stencil exactly, estimates the KDE term's curvature per
+  pixel by the secant of its gradient (clipped to [curvature_floor, 1] / sigma^2: the curvature
+  (1 - Var_w[z]) / sigma^2 is at most 1 / sigma^2 and negative between separated modes) and solves
+  each Newton system with multigrid-preconditioned conjugate gradients: ~10 steps to convergence.
+- ``HierarchicalLBFGS``: ``optimistix.LBFGS`` for comparison, in preconditioned variables
+  d = d0 + D^-1/2 sum_l upsample_l(z_l), a Jacobi scaling (D = 1 / sigma^2 + diag(lambda H_reg)) of a
+  hierarchical basis over an image pyramid (``_hierarchical.py``), then a short solve in depth itself.
+- ``PaperGD``: the paper's reference, 100 steps of gradient descent with step size 0.2 (0.05 for TV).
+  Taken literally (raw gradient) that step diverges at once: the normal term's curvature is about
+  2 lambda = 2e7 per pixel. The paper does not say how its gradient was scaled; we apply the step to the
+  same Jacobi-preconditioned gradient, d <- d - eta g / D, which is stable for eta < 1.
+- ``NoSolver``: the initial depth (the argmax of the volume: the paper's "No Optimisation").
+
+Gradients flow through all of them: ``PaperGD`` is unrolled, ``StencilNewton`` and ``HierarchicalLBFGS``
+use optimistix's implicit adjoint (the implicit function theorem at the optimum, solved with
+conjugate gradients).
+"""
+
+from __future__ import annotations
+
+import abc
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import optimistix as optx
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from ._checks import check_count, check_weight
+from ._config import FusionConfig
+from ._hierarchical import from_pyramid, level_weights, pyramid_shapes
+from ._kde import kde_log_pdf_from_log
+from ._newton import AbstractCoupling, StencilQuasiNewton
+from ._regularisers import AbstractRegulariser
+from ._stencil import Multigrid, MultigridCG, Stencil
+
+# Floor of the KDE curvature in the Newton model, as a fraction of 1 / sigma^2 (its maximum).
+KDE_CURVATURE_FLOOR = 1e-2
+_TAGS = frozenset({lx.symmetric_tag, lx.positive_semidefinite_tag})
+
+
+class Extraction(eqx.Module):
+    """An extracted depth map with its final cost c(d), the solver steps taken and whether it converged.
+
+    ``converged`` is optimistix's verdict (``RESULTS.successful``: the tolerance was met before the step
+    budget) for ``StencilNewton`` and ``HierarchicalLBFGS``; for ``PaperGD`` (a fixed step count) whether
+    its last step was within its tolerance, |delta d| <= atol + rtol |d| at every pixel; always true for
+    ``NoSolver``.
+    """
+
+    depth: Float[Array, "H W"]
+    cost: Float[Array, ""]
+    steps: Int[Array, ""]
+    converged: Bool[Array, ""]
+
+
+class ExtractionCost(eqx.Module):
+    """c(d) = -sum_i log f_i(d_i) + lambda c_reg(d) of one volume: what every solver minimises.
+
+    ``log_probabilities``: log p of the volume (floored, see ``safe_log``); ``rays``: K^-1 u of every
+    pixel, which the normal term needs; ``config``: the bins and the KDE bandwidth sigma.
+    """
+
+    log_probabilities: Float[Array, "H W K"]
+    regulariser: AbstractRegulariser
+    rays: Float[Array, "H W 3"]
+    config: FusionConfig = eqx.field(static=True)
+
+    def __call__(self, depth: Float[ArrayLike, "H W"]) -> Float[Array, ""]:
+        cost = -jnp.sum(kde_log_pdf_from_log(self.log_probabilities, depth, self.config))
+        return cost + self.regulariser.cost(depth, self.rays)
+
+    def jacobi(self, depth: Float[ArrayLike, "H W"]) -> Float[Array, "H W"]:
+        """D = 1 / sigma^2 + diag(lambda H_reg(d)): a positive per-pixel curvature scale of c at ``depth``
+        (1 / sigma^2 is the KDE term's largest curvature)."""
+        diag = jnp.full(depth.shape, 1.0 / self.config.kde_sigma**2, depth.dtype)
+        return jax.lax.stop_gradient(diag + self.regulariser.diagonal(depth, self.rays))
+
+    def coupling(self) -> AbstractCoupling:
+        """lambda c_reg as the coupled part of c (its derivatives w.r.t. the data are not needed: the
+        solver's model only shapes its steps)."""
+        return jax.lax.stop_gradient(self.regulariser.coupling(self.rays))
+
+    def clip(self, depth: Float[ArrayLike, "H W"]) -> Float[Array, "H W"]:
+        """Depths outside the bin range have no support in the volume (only Gaussian tails): clip them."""
+        return jnp.clip(depth, self.config.min_depth, self.config.max_depth)
+
+
+def _evaluate(depth, cost: ExtractionCost):
+    return cost(depth)
+
+
+def implicit_adjoint(
+    coupling_hessian: Stencil | None,
+    shape: tuple[int, int],
+    config: FusionConfig,
+    scale: Float[ArrayLike, "H W"] | None = None,
+) -> optx.ImplicitAdjoint:
+    """optimistix's implicit adjoint with a multigrid-preconditioned CG (``MultigridCG``).
+
+    The preconditioner models the Hessian of c in the solver's variables: the regulariser's stencil
+    (lambda included) plus 1 / sigma^2, the KDE term's largest curvature, on the diagonal; with
+    ``scale`` (variables u with d = d_0 + scale * u) it is S H S.
+    """
+    h, w = shape
+    diag = jnp.full(shape, 1.0 / config.kde_sigma**2, jnp.float32)
+    if coupling_hessian is None:
+        model = Stencil(diag, jnp.zeros((h, w - 1), jnp.float32), jnp.zeros((h - 1, w), jnp.float32))
+    else:
+        model = Stencil(diag + coupling_hessian.centre, coupling_hessian.right, coupling_hessian.down)
+    if scale is not None:
+        model = model.scaled(scale)
+    return optx.ImplicitAdjoint(linear_solver=MultigridCG(Multigrid(jax.lax.stop_gradient(model))))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _with_known_value(fn, value, *args):
+    """fn(*args) when its value is already known: the primal returns ``value``, derivatives are fn's."""
+    return value
+
+
+@_with_known_value.defjvp
+def _with_known_value_jvp(fn, primals, tangents):
+    value, *args = primals
+    _, *t_args = tangents
+    return value, jax.jvp(fn, tuple(args), tuple(t_args))[1]
+
+
+def _check_tolerances(solver) -> None:
+    check_weight(solver.rtol, "rtol", positive=True)
+    check_weight(solver.atol, "atol", positive=True)
+
+
+class AbstractExtractionSolver(eqx.Module):
+    """A minimiser of the extraction cost c(d); its settings are static fields (hashable, so a jitted
+    extraction compiles once per solver setting, like optimistix's solvers)."""
+
+    @abc.abstractmethod
+    def solve(self, cost: ExtractionCost, depth0: Float[Array, "H W"]) -> Extraction:
+        """Minimise ``cost`` from ``depth0``.
+
+        ``depth0`` carries its derivatives: a solver whose result depends on its start (``PaperGD``,
+        ``NoSolver``) differentiates through it; the implicit adjoints differentiate the optimum, which
+        does not depend on where the solve started.
+        """
+
+
+class NoSolver(AbstractExtractionSolver):
+    """No optimisation: the initial depth as it is (the argmax: the paper's "No Optimisation" row)."""
+
+    def solve(self, cost, depth0):
+        return Extraction(depth0, cost(depth0), jnp.asarray(0, jnp.int32), jnp.asarray(True))
+
+
+class StencilNewton(AbstractExtractionSolver):
+    """Structured quasi-Newton (``StencilQuasiNewton``) with optimistix's implicit adjoint.
+
+    Stops when the step and the change of the cost are both below ``atol + rtol |.|`` (optimistix's
+    Cauchy test in the RMS norm) or after ``max_steps``; each Newton system gets ``cg_steps`` steps of
+    multigrid-preconditioned CG. The KDE term's curvature estimate is clipped to
+    [curvature_floor, 1] / sigma^2: the floor keeps the model positive definite where c_f is concave
+    (between separated modes).
+    """
+
+    rtol: float = eqx.field(static=True, default=1e-4)
+    atol: float = eqx.field(static=True, default=1e-4)
+    max_steps: int = eqx.field(static=True, default=100)
+    cg_steps: int = eqx.field(static=True, default=10)
+    curvature_floor: float = eqx.field(static=True, default=KDE_CURVATURE_FLOOR)
+
+    def __check_init__(self):
+        _check_tolerances(self)
+        check_count(self.max_steps, "max_steps")
+        check_count(self.cg_steps, "cg_steps")
+        check_weight(self.curvature_floor, "curvature_floor", positive=True)
+
+    def minimiser(self, cost: ExtractionCost) -> StencilQuasiNewton:
+        """The optimistix solver for ``cost``: its regulariser as the coupled part."""
+        sigma2 = cost.config.kde_sigma**2
+        bounds = (self.curvature_floor / sigma2, 1.0 / sigma2)
+        return StencilQuasiNewton(self.rtol, self.atol, cost.coupling(), bounds, self.cg_steps)
+
+    def solve(self, cost, depth0):
+        d0 = jax.lax.stop_gradient(depth0)
+        solver = self.minimiser(cost)
+        sol = optx.minimise(
+            _evaluate,
+            solver,
+            d0,
+            args=cost,
+            max_steps=self.max_steps,
+            throw=False,
+            adjoint=implicit_adjoint(solver.descent.coupling.hessian(d0), d0.shape, cost.config),
+            tags=_TAGS,
+        )
+        depth = cost.clip(sol.value)
+        # The solver's last accepted cost is the cost of its solution unless clipping moved it: reuse it
+        # (one KDE pass saved). Its derivatives are those of c at fixed depth: at the optimum dc/dd = 0
+        # (and clipped pixels do not move), so that is the whole derivative (the envelope theorem).
+        clipped = jnp.any(depth != sol.value)
+        known = jax.lax.cond(clipped, lambda: cost(depth), lambda: sol.state.f_info.f)
+        fixed = jax.lax.stop_gradient(depth)
+        final = _with_known_value(_evaluate, jax.lax.stop_gradient(known), fixed, cost)
+        return Extraction(
+            depth, final, sol.stats["num_steps"].astype(jnp.int32), sol.result == optx.RESULTS.successful
+        )
+
+
+class HierarchicalLBFGS(AbstractExtractionSolver):
+    """``optimistix.LBFGS`` in a Jacobi-scaled hierarchical basis, then ``polish_steps`` in depth itself.
+
+    d = d_0 + D^-1/2 sum_l c_l upsample_l(z_l) (``_hierarchical.py``), D the Jacobi scale at d_0; at most
+    ``max_steps`` L-BFGS steps to ``rtol`` / ``atol``. The basis is over-complete, so its Hessian is
+    singular: gradients come from the short polishing solve in u with d = d* + D^-1/2 u, whose implicit
+    adjoint (CG on the Jacobi-scaled Hessian, positive definite at a strict minimum) is well posed.
+    """
+
+    rtol: float = eqx.field(static=True, default=1e-4)
+    atol: float = eqx.field(static=True, default=1e-4)
+    max_steps: int = eqx.field(static=True, default=100)
+    polish_steps: int = eqx.field(static=True, default=10)
+
+    def __check_init__(self):
+        _check_tolerances(self)
+        check_count(self.max_steps, "max_steps")
+        check_count(self.polish_steps, "polish_steps")
+
+    def solve(self, cost, depth0):
+        d0 = jax.lax.stop_gradient(depth0)
+        shape = d0.shape
+        diag = cost.jacobi(d0)
+        scale = jax.lax.rsqrt(diag)
+        shapes = pyramid_shapes(*shape)
+        weights = level_weights(len(shapes), jnp.mean((1.0 / cost.config.kde_sigma**2) / diag))
+
+        def cost_z(z, args):
+            cost_, d0_, scale_ = args
+            return cost_(d0_ + scale_ * from_pyramid(z, shape, weights))
+
+        solver = optx.LBFGS(rtol=self.rtol, atol=self.atol)
+        sol = optx.minimise(
+            cost_z,
+            solver,
+            tuple(jnp.zeros(s, d0.dtype) for s in shapes),
+            args=jax.lax.stop_gradient((cost, d0, scale)),
+            max_steps=self.max_steps,
+            throw=False,
+        )
+        z_depth = jax.lax.stop_gradient(d0 + scale * from_pyramid(sol.value, shape, weights))
+
+        def cost_u(u, args):
+            cost_, scale_ = args
+            return cost_(z_depth + scale_ * u)
+
+        polish = optx.minimise(
+            cost_u,
+            solver,
+            jnp.zeros_like(d0),
+            args=(cost, scale),
+            max_steps=self.polish_steps,
+            throw=False,
+            adjoint=implicit_adjoint(cost.coupling().hessian(d0), shape, cost.config, scale),
+            tags=_TAGS,
+        )
+        depth = cost.clip(z_depth + scale * polish.value)
+        steps = sol.stats["num_steps"] + polish.stats["num_steps"]
+        # The polish has a small fixed budget by design: convergence is the main solve's.
+        return Extraction(depth, cost(depth), steps.astype(jnp.int32), sol.result == optx.RESULTS.successful)
+
+
+class PaperGD(AbstractExtractionSolver):
+    """The paper's reference: ``steps`` steps of Jacobi-preconditioned gradient descent, unrolled.
+
+    d <- d - eta grad c(d) / D(d), D the Jacobi scale (``ExtractionCost.jacobi``); ``step`` = eta, None
+    for the paper's value with the regulariser (``paper_gd_step``: 0.2, TV 0.05). ``converged``: the last
+    step was within ``atol + rtol |d|`` at every pixel.
+    """
+
+    steps: int = eqx.field(static=True, default=100)
+    step: float | None = eqx.field(static=True, default=None)
+    rtol: float = eqx.field(static=True, default=1e-4)
+    atol: float = eqx.field(static=True, default=1e-4)
+
+    def __check_init__(self):
+        check_count(self.steps, "steps")
+        if self.step is not None:
+            check_weight(self.step, "step", positive=True)
+        _check_tolerances(self)
+
+    def solve(self, cost, depth0):
+        regulariser = cost.regulariser
+        eta = regulariser.paper_gd_step if self.step is None else self.step
+        grad = jax.grad(cost)
+        diag = cost.jacobi(jax.lax.stop_gradient(depth0))
+
+        def step(_, carry):
+            d, _ = carry
+            # TV's curvature moves with d (1 / |grad d| where the map is flat): its Jacobi scale is
+            # re-read every step, or the unrolled derivative of the iteration blows up where d flattens.
+            scale = diag if regulariser.is_quadratic else cost.jacobi(d)
+            delta = eta * grad(d) / scale
+            return d - delta, delta
+
+        d_end, last = jax.lax.fori_loop(0, self.steps, step, (depth0, jnp.zeros_like(depth0)))
+        depth = cost.clip(d_end)
+        small = jnp.abs(last) <= self.atol + self.rtol * jnp.abs(d_end)
+        converged = jnp.all(small) & (self.steps > 0)
+        return Extraction(depth, cost(depth), jnp.asarray(self.steps, jnp.int32), converged)
+
+
+# Every solver the library offers (the tests run each with each regulariser).
+SOLVERS: tuple[type[AbstractExtractionSolver], ...] = (StencilNewton, HierarchicalLBFGS, PaperGD, NoSolver)
