@@ -17,7 +17,6 @@ Medians of several runs after a warm-up (compilation excluded). Writes results/b
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import shlex
 import sys
@@ -193,35 +192,35 @@ def main(argv=None) -> int:
     for f in frames[1:]:
         state = fj.add_frame(state, f.image, f.world_from_camera, k, config)
 
-    def extract(solver, cfg=config):
-        return fj.extract(state, k, cfg, "normals", "argmax", solver)
+    def extract(solver, st=state, weight=fj.NormalRegulariser.paper_weight):
+        regulariser = fj.NormalRegulariser.from_prior(st.prior, weight=weight)
+        return fj.extract_depth(st.probabilities, k, config, regulariser=regulariser, solver=solver)
 
-    def measure(key, solver, cfg=config):
-        """Record ``key``_ms (median), _cost and _steps of one extraction; return its result."""
-        result = extract(solver, cfg)
-        r[f"{key}_ms"] = median_ms(lambda: extract(solver, cfg).depth, args.repeats)
+    def measure(key, solver, st=state, weight=fj.NormalRegulariser.paper_weight, converged=False):
+        """Record ``key``_ms (median), _cost and _steps (and _converged) of one extraction; return it."""
+        result = extract(solver, st, weight)
+        r[f"{key}_ms"] = median_ms(lambda: extract(solver, st, weight).depth, args.repeats)
         r[f"{key}_cost"] = float(result.cost)
         r[f"{key}_steps"] = int(result.steps)
+        if converged:
+            r[f"{key}_converged"] = bool(result.converged)
         return result
 
     # The chosen solver (structured Newton, multigrid CG) to its tolerance; L-BFGS and the paper's GD.
-    newton = measure("extraction", "newton")
-    measure("lbfgs", "lbfgs")
-    measure("gd100", "gd")
-    r["argmax_cost"] = float(extract("none").cost)
+    newton = measure("extraction", fj.StencilNewton())
+    measure("lbfgs", fj.HierarchicalLBFGS())
+    measure("gd100", fj.PaperGD())
+    r["argmax_cost"] = float(extract(fj.NoSolver()).cost)
     # The same solver stopped at a budget of 4 steps (not converged), for the record.
-    measure("extraction_4steps", "newton", dataclasses.replace(config, solver_max_steps=4))
+    measure("extraction_4steps", fj.StencilNewton(max_steps=4))
     # How converged: the same solve with a 100x tighter tolerance (L1-rel between the two depth maps).
-    tight = extract(
-        "newton", dataclasses.replace(config, solver_rtol=1e-6, solver_atol=1e-6, solver_max_steps=200)
-    )
+    tight = extract(fj.StencilNewton(rtol=1e-6, atol=1e-6, max_steps=200))
     r["extraction_l1_rel_to_tight_solve"] = float(jnp.mean(jnp.abs(newton.depth - tight.depth) / tight.depth))
     r["extraction_tight_cost"] = float(tight.cost)
     if source is not None and source.lambda_normal is not None:
         # What ``make eval`` runs with this network: its calibrated lambda (stored in the checkpoint) on
         # volumes fused with its fitted likelihood calibration (when it has one), the same 3 frames.
         lam = source.lambda_normal
-        cal_config = dataclasses.replace(config, lambda_normal=lam)
         cal = source.calibration
         cal_state = fj.init_keyframe(kf.image, kf.world_from_camera, prior, config, calibration=cal)
         for f in frames[1:]:
@@ -230,19 +229,8 @@ def main(argv=None) -> int:
         r["calibrated_settings"] = (
             f"lambda_normal = {lam:g}, likelihood calibration: {source.calibration_name}"
         )
-
-        def measure_calibrated(key, solver):
-            def run():
-                return fj.extract(cal_state, k, cal_config, "normals", "argmax", solver)
-
-            result = run()
-            r[f"{key}_ms"] = median_ms(lambda: run().depth, args.repeats)
-            r[f"{key}_cost"] = float(result.cost)
-            r[f"{key}_steps"] = int(result.steps)
-            r[f"{key}_converged"] = bool(result.converged)
-
-        measure_calibrated("extraction_calibrated", "newton")
-        measure_calibrated("gd100_calibrated", "gd")
+        measure("extraction_calibrated", fj.StencilNewton(), cal_state, lam, converged=True)
+        measure("gd100_calibrated", fj.PaperGD(), cal_state, lam, converged=True)
         r["extraction_calibrated_vs_gd100"] = r["extraction_calibrated_ms"] / r["gd100_calibrated_ms"]
 
     if not args.no_network:

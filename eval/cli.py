@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import os
 import platform
@@ -194,15 +193,17 @@ def _run(args, out_root: Path, argv=None) -> int:
         prior_source = make_prior_source(args.prior, config, args.checkpoint)
         if args.calibration == "paper":
             prior_source.calibration, prior_source.calibration_name = None, "paper"
-        if args.lambda_normal is not None:
-            config = dataclasses.replace(config, lambda_normal=args.lambda_normal)
-        elif prior_source.lambda_normal is not None:
-            config = dataclasses.replace(config, lambda_normal=prior_source.lambda_normal)
+        lambda_normal = next(
+            lam
+            for lam in (args.lambda_normal, prior_source.lambda_normal, fj.NormalRegulariser.paper_weight)
+            if lam is not None
+        )
     except (DataError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    result = evaluate_sequence(sequence.frames, prior_source, config, progress=not args.no_progress)
-    result.lambda_normal = config.lambda_normal
+    result = evaluate_sequence(
+        sequence.frames, prior_source, config, lambda_normal=lambda_normal, progress=not args.no_progress
+    )
     result.dropped = dict(sequence.dropped)
     result.command = shlex.join(["python", "-m", "eval", *(sys.argv[1:] if argv is None else argv)])
     result.machine = machine_record()

@@ -36,19 +36,24 @@ from .probabilistic import (
     volume_scores,
 )
 
-# (table, row) -> (volume, regulariser, init, solver). The paper initialises the photometric-only
-# optimisation at the expected depth (its argmax is too noisy on textureless surfaces).
-VARIANTS: dict[tuple[str, str], tuple[str, str, str, str]] = {
-    ("fusion", "network"): ("network", "normals", "argmax", "newton"),
-    ("fusion", "constant"): ("constant", "normals", "argmax", "newton"),
-    ("fusion", "photometric"): ("photometric", "normals", "expected", "newton"),
-    ("fusion", "fused"): ("fused", "normals", "argmax", "newton"),
-    ("regularisation", "none"): ("fused", "none", "argmax", "none"),
-    ("regularisation", "smoothing"): ("fused", "none", "argmax", "newton"),
-    ("regularisation", "tv"): ("fused", "tv", "argmax", "newton"),
-    ("regularisation", "normals"): ("fused", "normals", "argmax", "newton"),
-    ("warping", "off"): ("fused_nowarp", "normals", "argmax", "newton"),
-    ("warping", "on"): ("fused", "normals", "argmax", "newton"),
+# (table, row) -> (volume, regulariser, init, solver). The regulariser is a class, built for each keyframe
+# from its volume's prior (``from_prior``: the normal term reads the prior's normals and boundaries). The
+# paper initialises the photometric-only optimisation at the expected depth (its argmax is too noisy on
+# textureless surfaces).
+_NEWTON = fj.StencilNewton()
+VARIANTS: dict[
+    tuple[str, str], tuple[str, type[fj.AbstractRegulariser], str, fj.AbstractExtractionSolver]
+] = {
+    ("fusion", "network"): ("network", fj.NormalRegulariser, "argmax", _NEWTON),
+    ("fusion", "constant"): ("constant", fj.NormalRegulariser, "argmax", _NEWTON),
+    ("fusion", "photometric"): ("photometric", fj.NormalRegulariser, "expected", _NEWTON),
+    ("fusion", "fused"): ("fused", fj.NormalRegulariser, "argmax", _NEWTON),
+    ("regularisation", "none"): ("fused", fj.NoRegulariser, "argmax", fj.NoSolver()),
+    ("regularisation", "smoothing"): ("fused", fj.NoRegulariser, "argmax", _NEWTON),
+    ("regularisation", "tv"): ("fused", fj.TVRegulariser, "argmax", _NEWTON),
+    ("regularisation", "normals"): ("fused", fj.NormalRegulariser, "argmax", _NEWTON),
+    ("warping", "off"): ("fused_nowarp", fj.NormalRegulariser, "argmax", _NEWTON),
+    ("warping", "on"): ("fused", fj.NormalRegulariser, "argmax", _NEWTON),
 }
 PHOTOMETRIC_VOLUMES = ("photometric", "fused", "fused_nowarp")
 
@@ -150,8 +155,10 @@ class _Keyframe:
         config,
         previous: _Keyframe | None,
         clock: _Stopwatch,
+        weights: dict[type[fj.AbstractRegulariser], dict[str, float]],
     ):
         self.index, self.frame, self.config, self.clock = index, frame, config, clock
+        self.weights = weights  # each regulariser class's constructor keywords (its weight)
         prior = clock.run("network", prior_source, frame.image, frame.intrinsics)
         # Photometric-only: the uniform distribution, with the network's normals for the regulariser.
         photometric_prior = fj.Prior(fj.uniform_prior(config).probabilities, prior.normals, prior.boundaries)
@@ -209,15 +216,16 @@ class _Keyframe:
                 continue
             spec = (volume, regulariser, init, solver)
             if spec not in cache:
+                state = self.states[volume]
                 e = self.clock.run(
                     "extraction",
-                    fj.extract,
-                    self.states[volume],
+                    fj.extract_depth,
+                    state.probabilities,
                     self.frame.intrinsics,
                     self.config,
-                    regulariser,
-                    init,
-                    solver,
+                    regulariser=regulariser.from_prior(state.prior, **self.weights.get(regulariser, {})),
+                    solver=solver,
+                    init=init,
                 )
                 cache[spec] = (np.asarray(e.depth), {"steps": int(e.steps), "converged": bool(e.converged)})
             depths[key], solves[key] = cache[spec]
@@ -265,9 +273,16 @@ def probe_pixels(gt: np.ndarray, count: int = 4) -> np.ndarray:
 
 
 def evaluate_sequence(
-    frames: list[Frame], prior_source: PriorSource, config: fj.FusionConfig, *, progress: bool = True
+    frames: list[Frame],
+    prior_source: PriorSource,
+    config: fj.FusionConfig,
+    *,
+    lambda_normal: float = fj.NormalRegulariser.paper_weight,
+    progress: bool = True,
 ) -> EvaluationResult:
     """Map the sequence keyframe by keyframe (keyframe policy: ``fj.inlier_fraction``) and score all variants.
+
+    ``lambda_normal``: the normal term's weight in every "Normals" row (TV keeps the paper's weight).
 
     The first frame after a new keyframe is always fused; from then on a frame whose inlier fraction
     against the fused volume drops below ``config.keyframe_inlier_fraction`` starts a new keyframe.
@@ -275,6 +290,7 @@ def evaluate_sequence(
     """
     start = time.perf_counter()
     clock = _Stopwatch()
+    weights = {fj.NormalRegulariser: {"weight": lambda_normal}}
     results: list[KeyframeResult] = []
     current: _Keyframe | None = None
     pixels = None
@@ -291,11 +307,13 @@ def evaluate_sequence(
             )
             if fj.needs_new_keyframe(fraction, config):
                 results.append(current.finish(pixels))
-                current = _Keyframe(i, frame, prior_source, config, previous=current, clock=clock)
+                current = _Keyframe(
+                    i, frame, prior_source, config, previous=current, clock=clock, weights=weights
+                )
                 pixels = probe_pixels(frame.depth)
                 continue
         if current is None:
-            current = _Keyframe(i, frame, prior_source, config, previous=None, clock=clock)
+            current = _Keyframe(i, frame, prior_source, config, previous=None, clock=clock, weights=weights)
             pixels = probe_pixels(frame.depth)
             continue
         current.add(frame)
@@ -308,4 +326,5 @@ def evaluate_sequence(
         prior_source.name,
         stage_times_s=clock.times,
         calibration=prior_source.calibration_name,
+        lambda_normal=lambda_normal,
     )

@@ -13,7 +13,6 @@ fused with its likelihood calibration (``--paper`` for lambda 1e7 and the paper'
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
 import jax
@@ -21,7 +20,6 @@ import lineax as lx
 import numpy as np
 
 import fusion_jax as fj
-from fusion_jax import _extraction as ex
 from fusion_jax._fusion import safe_log
 from fusion_jax.data import DEFAULT_EVAL_SEED, load_tum, write_synthetic_sequence
 
@@ -44,30 +42,26 @@ def main(argv=None) -> int:
     kf, k = frames[0], frames[0].intrinsics
     source = NetworkPriorSource(config, args.checkpoint)
     cal = None if args.paper else source.calibration
+    lam = fj.NormalRegulariser.paper_weight
     if not args.paper and source.lambda_normal is not None:
-        config = dataclasses.replace(config, lambda_normal=source.lambda_normal)
+        lam = source.lambda_normal
     state = fj.init_keyframe(kf.image, kf.world_from_camera, source(kf.image, k), config, calibration=cal)
     for f in frames[1:]:
         state = fj.add_frame(state, f.image, f.world_from_camera, k, config, calibration=cal)
-    print(f"lambda_normal = {config.lambda_normal:g}, likelihood: {'paper' if cal is None else 'calibrated'}")
+    print(f"lambda_normal = {lam:g}, likelihood: {'paper' if cal is None else 'calibrated'}")
 
     h, w = config.shape
-    rays = k.rays(h, w)
-    log_p = safe_log(state.probabilities, config)
-    normals, boundaries = state.prior.normals, state.prior.boundaries
-    hessian = fj.normal_cost_hessian(normals, boundaries, rays, config)
-    coupling = ex.RegulariserCoupling(hessian, "normals", config)
-    bounds = (ex.KDE_CURVATURE_FLOOR / config.kde_sigma**2, 1.0 / config.kde_sigma**2)
-    solver = fj.StencilNewton(
-        config.solver_rtol, config.solver_atol, coupling, bounds, config.solver_cg_steps
-    )
-    fn_args = (log_p, normals, boundaries, rays)
+    regulariser = fj.NormalRegulariser.from_prior(state.prior, weight=lam)
+    cost = fj.ExtractionCost(safe_log(state.probabilities, config), regulariser, k.rays(h, w), config)
+    # The extraction's own optimistix solver (fj.StencilNewton().solve runs it to the end in one loop).
+    solver = fj.StencilNewton().minimiser(cost)
+    fn_args = cost
     tags = frozenset({lx.symmetric_tag, lx.positive_semidefinite_tag})
 
-    def fn(depth, fn_args):
-        return ex.extraction_cost(depth, *fn_args, config, "normals"), None
+    def fn(depth, c):
+        return c(depth), None
 
-    y = ex.argmax_depth(state.probabilities, config)
+    y = fj.argmax_depth(state.probabilities, config)
     f_struct = jax.eval_shape(lambda: fn(y, fn_args)[0])
     solver_state = solver.init(fn, y, fn_args, {}, f_struct, jax.eval_shape(lambda: None), tags)
     step = jax.jit(lambda y, s: solver.step(fn, y, fn_args, {}, s, tags)[:2])
@@ -93,13 +87,17 @@ def main(argv=None) -> int:
         count, labels = cv2.connectedComponents(moving.astype(np.uint8), connectivity=4)
         sizes = np.bincount(labels[moving])
         count -= 1  # label 0 is the background
-        curvature = np.asarray(fj.kde_neg_log_pdf_curvature(log_p, y, config))[moving] * config.kde_sigma**2
+        curvature = np.asarray(fj.kde_neg_log_pdf_curvature(cost.log_probabilities, y, config))[moving]
+        curvature = curvature * config.kde_sigma**2
         print(
             f"still moving > 1 mm: {int(moving.sum())} pixels in {count} regions (largest {sizes.max()}), "
             f"{(moved[moving] > 0).mean():.0%} away from the camera; their KDE curvature x sigma^2 "
             f"(1: one Gaussian, < 0: between modes), 5/50/95 %: {np.percentile(curvature, [5, 50, 95])}"
         )
-    gd, none = (fj.extract(state, k, config, "normals", "argmax", s) for s in ("gd", "none"))
+    gd, none = (
+        fj.extract_depth(state.probabilities, k, config, regulariser=regulariser, solver=s)
+        for s in (fj.PaperGD(), fj.NoSolver())
+    )
     print(f"GD100 cost {float(gd.cost):.6g}; argmax cost {float(none.cost):.6g}")
     return 0
 

@@ -72,9 +72,14 @@ def tune_lambda(
                 state, f.image, f.world_from_camera, kf.intrinsics, config, calibration=calibration
             )
         for lam in LAMBDA_GRID:
-            cfg = dataclasses.replace(config, lambda_normal=lam)
-            reg, solver = ("normals", "newton") if lam > 0 else ("none", "none")
-            depth = fj.extract(state, kf.intrinsics, cfg, reg, "argmax", solver).depth
+            # lambda is an array leaf of the regulariser: the whole grid runs one compiled extraction.
+            if lam > 0:
+                reg, solver = fj.NormalRegulariser.from_prior(state.prior, weight=lam), fj.StencilNewton()
+            else:
+                reg, solver = fj.NoRegulariser(), fj.NoSolver()
+            depth = fj.extract_depth(
+                state.probabilities, kf.intrinsics, config, regulariser=reg, solver=solver
+            ).depth
             scores[lam].append(depth_metrics(np.asarray(depth), kf.depth)["l1_rel"])
     return {lam: float(np.mean(v)) for lam, v in scores.items()}
 

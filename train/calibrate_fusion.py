@@ -34,7 +34,6 @@ import sys
 import time
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jaxlie
@@ -325,15 +324,15 @@ def mapper_l1(frames, start, following, prior, config, cal, lambda_normal):
             states[name] = fj.add_frame(
                 states[name], f.image, f.world_from_camera, kf.intrinsics, config, calibration=cal
             )
-    cfg = dataclasses.replace(config, lambda_normal=lambda_normal)
     out = {}
     for name, st in states.items():
         init = "expected" if name == "photometric" else "argmax"
-        depth = fj.extract(st, kf.intrinsics, cfg, "normals", init, "newton").depth
+        reg = fj.NormalRegulariser.from_prior(st.prior, weight=lambda_normal)
+        depth = fj.extract_depth(st.probabilities, kf.intrinsics, config, regulariser=reg, init=init).depth
         out[name] = depth_metrics(np.asarray(depth), kf.depth)["l1_rel"]
-        out[name + "_argmax"] = depth_metrics(np.asarray(fj.argmax_depth(st.probabilities, cfg)), kf.depth)[
-            "l1_rel"
-        ]
+        out[name + "_argmax"] = depth_metrics(
+            np.asarray(fj.argmax_depth(st.probabilities, config)), kf.depth
+        )["l1_rel"]
     return out
 
 
@@ -354,18 +353,18 @@ def regulariser_study(frames, start, following, prior, config, cal) -> dict[str,
     normals, ok = normals_from_depth(kf.depth, kf.intrinsics)
     gt_normals = np.where(ok[..., None], normals, np.asarray(prior.normals))  # network's where GT has none
     gt_prior = fj.Prior(prior.probabilities, gt_normals.astype(np.float32), boundaries_from_depth(kf.depth))
-    gt_state = eqx.tree_at(lambda s: s.prior, state, gt_prior)
     out = {}
 
-    def score(st, cfg, reg):
-        depth = fj.extract(st, kf.intrinsics, cfg, reg, "argmax", "newton").depth
+    def score(st, reg):
+        depth = fj.extract_depth(st.probabilities, kf.intrinsics, config, regulariser=reg).depth
         return depth_metrics(np.asarray(depth), kf.depth)["l1_rel"]
 
-    out["tv"] = score(state, config, "tv")
+    out["tv"] = score(state, fj.TVRegulariser())
     for lam in STUDY_LAMBDAS:
-        cfg = dataclasses.replace(config, lambda_normal=lam)
-        out[f"normals_network_{lam:g}"] = score(state, cfg, "normals")
-        out[f"normals_gt_{lam:g}"] = score(gt_state, cfg, "normals")
+        out[f"normals_network_{lam:g}"] = score(
+            state, fj.NormalRegulariser.from_prior(state.prior, weight=lam)
+        )
+        out[f"normals_gt_{lam:g}"] = score(state, fj.NormalRegulariser.from_prior(gt_prior, weight=lam))
     # How rough the network's normals are: the mean angle to the GT normals where both exist.
     cos = np.sum(np.asarray(prior.normals) * normals, axis=-1)
     out["normal_angle_deg"] = float(np.degrees(np.mean(np.arccos(np.clip(cos[ok], -1, 1)))))
@@ -498,7 +497,7 @@ def main(argv=None) -> int:
         return 2
     if args.warp_only:
         return fit_warp(args, network, ckpt, sources, config, log)
-    lambda_normal = float(ckpt.metadata.get("lambda_normal", config.lambda_normal))
+    lambda_normal = float(ckpt.metadata.get("lambda_normal", fj.NormalRegulariser.paper_weight))
     cache = Path(args.cache) if args.cache else None
     if cache is not None and cache.is_file():  # resume: the SSD samples are the slow part
         fit_parts, held_parts, held_index = _load_cache(cache)
