@@ -17,7 +17,9 @@ extraction of each table row) and compared with the keyframe's ground-truth dept
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import numpy as np
@@ -132,14 +134,32 @@ class EvaluationResult:
 
 
 class _Stopwatch:
-    """Seconds spent per stage; each stage blocks on its JAX results so async dispatch is not misbooked."""
+    """Seconds spent per stage; each stage blocks on its JAX results so async dispatch is not misbooked.
 
-    def __init__(self):
+    ``run_all`` runs independent calls of one stage (the extractions of a keyframe's rows) in ``pool``'s
+    threads. XLA:CPU runs an extraction's small per-step programs on about one core, and JAX releases the
+    GIL while they run: on the 2-core machine the extractions of fr1/rpy's first 40 frames took 23-25 s
+    in two threads against 33-38 s one after the other. Each result is the same program's result,
+    whatever the order.
+    """
+
+    def __init__(self, pool: ThreadPoolExecutor | None = None):
         self.times = {"network": 0.0, "photometric": 0.0, "warping": 0.0, "extraction": 0.0}
+        self.pool = pool
 
     def run(self, stage: str, fn, *args, **kwargs):
         start = time.perf_counter()
         out = jax.block_until_ready(fn(*args, **kwargs))
+        self.times[stage] += time.perf_counter() - start
+        return out
+
+    def run_all(self, stage: str, calls: list) -> list:
+        """[call() for call in calls], concurrently when there is a pool; the stage's wall time is booked."""
+        start = time.perf_counter()
+        if self.pool is None or len(calls) < 2:
+            out = [jax.block_until_ready(call()) for call in calls]
+        else:
+            out = list(self.pool.map(lambda call: jax.block_until_ready(call()), calls))
         self.times[stage] += time.perf_counter() - start
         return out
 
@@ -195,6 +215,8 @@ class _Keyframe:
         return int(self.states["fused"].frames_fused)
 
     def add(self, frame: Frame):
+        # One after the other: each cost volume is large enough for XLA:CPU to use every core itself
+        # (threads measured no faster here, unlike the extractions in ``finish``).
         for name in PHOTOMETRIC_VOLUMES:
             self.states[name] = self.clock.run(
                 "photometric",
@@ -211,23 +233,25 @@ class _Keyframe:
         gt = self.frame.depth
         metrics, sums, depths, solves, cache = {}, {}, {}, {}, {}
         scores, probabilistic, sparsification = {}, {}, {}
-        for key, (volume, regulariser, init, solver) in VARIANTS.items():
-            if volume not in self.states:
-                continue
-            spec = (volume, regulariser, init, solver)
-            if spec not in cache:
-                state = self.states[volume]
-                e = self.clock.run(
-                    "extraction",
-                    fj.extract_depth,
-                    state.probabilities,
-                    self.frame.intrinsics,
-                    self.config,
-                    regulariser=regulariser.from_prior(state.prior, **self.weights.get(regulariser, {})),
-                    solver=solver,
-                    init=init,
-                )
-                cache[spec] = (np.asarray(e.depth), {"steps": int(e.steps), "converged": bool(e.converged)})
+        rows = {key: spec for key, spec in VARIANTS.items() if spec[0] in self.states}
+        specs = list(dict.fromkeys(rows.values()))  # each distinct extraction once, in table order
+
+        def solve(spec):
+            volume, regulariser, init, solver = spec
+            state = self.states[volume]
+            return lambda: fj.extract_depth(
+                state.probabilities,
+                self.frame.intrinsics,
+                self.config,
+                regulariser=regulariser.from_prior(state.prior, **self.weights.get(regulariser, {})),
+                solver=solver,
+                init=init,
+            )
+
+        for spec, e in zip(specs, self.clock.run_all("extraction", [solve(s) for s in specs]), strict=True):
+            cache[spec] = (np.asarray(e.depth), {"steps": int(e.steps), "converged": bool(e.converged)})
+        for key, spec in rows.items():
+            volume = spec[0]
             depths[key], solves[key] = cache[spec]
             metrics[key] = depth_metrics(depths[key], gt)
             sums[key] = error_sums(depths[key], gt)
@@ -289,7 +313,11 @@ def evaluate_sequence(
     A keyframe that fused no reference frame (the last frame of a sequence) is not scored.
     """
     start = time.perf_counter()
-    clock = _Stopwatch()
+    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+        return _evaluate(frames, prior_source, config, lambda_normal, progress, _Stopwatch(pool), start)
+
+
+def _evaluate(frames, prior_source, config, lambda_normal, progress, clock, start) -> EvaluationResult:
     weights = {fj.NormalRegulariser: {"weight": lambda_normal}}
     results: list[KeyframeResult] = []
     current: _Keyframe | None = None
