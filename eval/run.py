@@ -215,18 +215,21 @@ class _Keyframe:
         return int(self.states["fused"].frames_fused)
 
     def add(self, frame: Frame):
-        # One after the other: each cost volume is large enough for XLA:CPU to use every core itself
-        # (threads measured no faster here, unlike the extractions in ``finish``).
+        # The photometric volumes share the keyframe's image and pose and the frames they fused, so one
+        # log-likelihood per frame (one cost volume) serves them all (``fj.frame_log_likelihood``).
+        log_l = self.clock.run(
+            "photometric",
+            fj.frame_log_likelihood,
+            self.states[PHOTOMETRIC_VOLUMES[0]],
+            frame.image,
+            frame.pose,
+            frame.intrinsics,
+            self.config,
+            calibration=self.calibration,
+        )
         for name in PHOTOMETRIC_VOLUMES:
             self.states[name] = self.clock.run(
-                "photometric",
-                fj.add_frame,
-                self.states[name],
-                frame.image,
-                frame.pose,
-                frame.intrinsics,
-                self.config,
-                calibration=self.calibration,
+                "photometric", fj.fuse_frame, self.states[name], log_l, self.config
             )
 
     def finish(self, pixels: np.ndarray) -> KeyframeResult:

@@ -36,6 +36,8 @@ from ._kde import kde_neg_log_pdf_curvature as kde_neg_log_pdf_curvature
 from ._kde import kde_pdf as kde_pdf
 from ._mapper import KeyframeState as KeyframeState
 from ._mapper import add_frame as add_frame
+from ._mapper import frame_log_likelihood as frame_log_likelihood
+from ._mapper import fuse_frame as fuse_frame
 from ._mapper import init_keyframe as init_keyframe
 from ._mapper import inlier_fraction as inlier_fraction
 from ._mapper import needs_new_keyframe as needs_new_keyframe

@@ -131,20 +131,49 @@ def init_keyframe(
     return _init_keyframe(image, _normalise(image), pose, prior, config, previous, intrinsics, calibration)
 
 
-@jit
-def _add_frame(state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration):
+def _log_likelihood(state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration):
     reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
     ssd, valid = normalised_cost_volume(
         keyframe_normalised, reference_normalised, intrinsics, reference_from_keyframe, config
     )
     if calibration is None:
         # Renormalisation per ray makes the likelihood's own normalisation redundant: fuse the logits.
-        log_l = photometric_logits(ssd, valid, config)
-    else:
-        log_l = calibrated_photometric_log_likelihood(ssd, valid, state.frames_fused, calibration, config)
-    probabilities = fuse_log_likelihood(state.probabilities, log_l, config)
+        return photometric_logits(ssd, valid, config)
+    return calibrated_photometric_log_likelihood(ssd, valid, state.frames_fused, calibration, config)
+
+
+def _fused(state, log_likelihood, config):
+    probabilities = fuse_log_likelihood(state.probabilities, log_likelihood, config)
     return eqx.tree_at(
         lambda s: (s.probabilities, s.frames_fused), state, (probabilities, state.frames_fused + 1)
+    )
+
+
+@jit
+def _add_frame(state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration):
+    log_l = _log_likelihood(
+        state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
+    )
+    return _fused(state, log_l, config)
+
+
+_frame_log_likelihood = jit(_log_likelihood)
+_fuse_frame = jit(_fused)
+
+
+def _checked_frame(state, image, world_from_camera, intrinsics, config, calibration):
+    check_state(state, config)
+    check_intrinsics(intrinsics)
+    image = _check_image(image, "image", config)
+    pose = as_pose(world_from_camera, "world_from_camera")
+    return (
+        state,
+        state.normalised,
+        _normalise(image),
+        pose,
+        intrinsics,
+        config,
+        _check_calibration(calibration),
     )
 
 
@@ -161,13 +190,42 @@ def add_frame(
 
     ``calibration``: a ``FusionCalibration`` whose photometric part (temperature, outlier weight, frame
     weight w (n + 1)^-beta for the keyframe's n-th frame) replaces softmax(-SSD / T); None (the default)
-    is the paper's likelihood with ``config.photometric_temperature``."""
+    is the paper's likelihood with ``config.photometric_temperature``.
+
+    The same as ``fuse_frame(state, frame_log_likelihood(state, ...), config)``, in one compilation."""
+    return _add_frame(*_checked_frame(state, image, world_from_camera, intrinsics, config, calibration))
+
+
+def frame_log_likelihood(
+    state: KeyframeState,
+    image: Float[ArrayLike, "H W 3"],
+    world_from_camera,
+    intrinsics: Intrinsics,
+    config: FusionConfig,
+    *,
+    calibration: FusionCalibration | None = None,
+) -> Float[Array, "H W K"]:
+    """The reference frame's photometric log-likelihood per bin, log l(k), that ``add_frame`` fuses.
+
+    Up to a per-ray constant (fusion renormalises each ray): -SSD_k / T with the neutral value for
+    invalid bins, or with ``calibration`` the weighted mixture w_n log((1 - eps) softmax(-SSD / T) + eps / K).
+    It depends on the state only through the keyframe's image and pose and, with a calibration, the count
+    n of frames it has fused: volumes of one keyframe that fused the same frames (the ablations of
+    ``python -m eval``) can share it, one cost volume per frame instead of one per volume."""
+    return _frame_log_likelihood(
+        *_checked_frame(state, image, world_from_camera, intrinsics, config, calibration)
+    )
+
+
+def fuse_frame(
+    state: KeyframeState, log_likelihood: Float[ArrayLike, "H W K"], config: FusionConfig
+) -> KeyframeState:
+    """p(k) proportional to p(k) l(k) per ray, and one more frame counted: ``add_frame``'s second half."""
     check_state(state, config)
-    check_intrinsics(intrinsics)
-    image = _check_image(image, "image", config)
-    pose = as_pose(world_from_camera, "world_from_camera")
-    calibration = _check_calibration(calibration)
-    return _add_frame(state, state.normalised, _normalise(image), pose, intrinsics, config, calibration)
+    log_likelihood = check_array(
+        log_likelihood, "log_likelihood", shape=(config.height, config.width, config.num_bins)
+    )
+    return _fuse_frame(state, log_likelihood, config)
 
 
 @jit

@@ -165,6 +165,35 @@ def test_photometric_update_keeps_volume_valid(sharpness):
     assert int(state.frames_fused) == 3
 
 
+@pytest.mark.parametrize("calibrated", [False, True])
+def test_add_frame_is_frame_log_likelihood_then_fuse_frame(calibrated):
+    """add_frame = fuse_frame(frame_log_likelihood(...)): one likelihood can serve several volumes of a
+    keyframe (eval's ablations), and the split reproduces the fused volume and the frame count."""
+    cfg = small_config(32, 24)
+    k = intrinsics_for(32, 24)
+    rng = np.random.default_rng(1)
+    img = jnp.asarray(rng.uniform(size=(24, 32, 3)), jnp.float32)
+    ref = jnp.asarray(np.roll(np.asarray(img), 1, axis=1))
+    cal = (
+        fj.FusionCalibration(photometric_temperature=1.5, frame_weight=0.8, frame_discount=1.0)
+        if calibrated
+        else None
+    )
+    prior = fj.Prior(random_volume(2, (24, 32, 64), 5.0), jnp.zeros((24, 32, 3)), jnp.zeros((24, 32)))
+    state = fj.init_keyframe(img, np.eye(4), prior, cfg, calibration=cal)
+    pose = look_pose([0.05, 0, 0])
+    for _ in range(2):  # the second frame has n = 1: the calibrated weight w (n + 1)^-beta changes
+        want = fj.add_frame(state, ref, pose, k, cfg, calibration=cal)
+        log_l = fj.frame_log_likelihood(state, ref, pose, k, cfg, calibration=cal)
+        got = fj.fuse_frame(state, log_l, cfg)
+        np.testing.assert_allclose(got.probabilities, want.probabilities, rtol=1e-6, atol=1e-9)
+        assert int(got.frames_fused) == int(want.frames_fused) == int(state.frames_fused) + 1
+        assert_valid_volume(got.probabilities)
+        state = got
+    with pytest.raises(ValueError, match="log_likelihood"):
+        fj.fuse_frame(state, log_l[:, :, :8], cfg)
+
+
 @pytest.mark.parametrize("shape", [(), (3,), (2, 5)])
 def test_scale_depth_distribution_invariants(shape):
     """Scaling depth by f moves every bin by log f / Δ bins: identity at f = 1, an exact one-bin shift at
