@@ -24,6 +24,7 @@ Per-map values come with sums (``probabilistic_sums``) so that keyframes can be 
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 from jaxtyping import Float
 
@@ -65,11 +66,15 @@ def nll_per_pixel(volume, gt, config: fj.FusionConfig, *, density: bool = False)
     return out
 
 
+# Compiled once per map shape: run op by op, the KDE's 64-bin sums were half of the scoring's time.
+_kde_log_pdf = jax.jit(fj.kde_log_pdf, static_argnums=2)
+
+
 def nll_kde_per_pixel(volume, gt, config: fj.FusionConfig) -> np.ndarray:
     """-log f(g) per pixel, f the KDE of ``fusion_jax.kde_log_pdf`` (a density in 1/m)."""
     p = np.asarray(volume, np.float32)
     g = np.asarray(gt, np.float32)
-    return -np.asarray(fj.kde_log_pdf(p, g, config), np.float64)
+    return -np.asarray(_kde_log_pdf(p, g, config), np.float64)
 
 
 def cdf_at(volume, gt, config: fj.FusionConfig) -> np.ndarray:
@@ -156,6 +161,8 @@ def probabilistic_sums(volume, gt, config: fj.FusionConfig) -> dict:
     """Sums over the valid pixels of one map (poolable): n, the NLL sums, interval hits, reliability bins."""
     gt = np.asarray(gt)
     m = valid_mask(gt)
+    # The KDE on the whole map (one shape per sequence: one compilation), then its valid pixels.
+    nll_kde = nll_kde_per_pixel(volume, np.where(m, gt, 1.0), config)[m]
     p, g = np.asarray(volume)[m], gt[m]
     conf, correct = confidence_and_correct(p, g, config)
     f = cdf_at(p, g, config)
@@ -163,7 +170,7 @@ def probabilistic_sums(volume, gt, config: fj.FusionConfig) -> dict:
         "n": float(m.sum()),
         "nll": float(np.sum(nll_per_pixel(p, g, config))),
         "nll_density": float(np.sum(nll_per_pixel(p, g, config, density=True))),
-        "nll_kde": float(np.sum(nll_kde_per_pixel(p, g, config))) if m.any() else 0.0,
+        "nll_kde": float(np.sum(nll_kde)),
         "coverage50": float(np.sum((f >= 0.25) & (f <= 0.75))),
         "coverage90": float(np.sum((f >= 0.05) & (f <= 0.95))),
         "reliability": {k: v.tolist() for k, v in reliability_sums(conf, correct).items()},
