@@ -21,9 +21,12 @@ measurement). The cloud is the union of every keyframe's points (no merging of o
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
+import os
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import jax.numpy as jnp
 import numpy as np
@@ -128,20 +131,34 @@ def reconstruct(
     keyframes: list[KeyframeDepth] = []
     state, index = None, 0
 
-    def finish():
+    def keyframe_depth(state, index) -> KeyframeDepth:
         reg = regulariser if isinstance(regulariser, AbstractRegulariser) else regulariser(state.prior)
         e = extract_depth(state.probabilities, intrinsics, config, regulariser=reg, solver=solver, init=init)
-        keyframes.append(
-            KeyframeDepth(
-                index=index,
-                depth=np.asarray(e.depth, np.float32),
-                std=np.asarray(depth_std(state.probabilities, config), np.float32),
-                converged=bool(e.converged),
-                frames_fused=int(state.frames_fused),
-            )
+        return KeyframeDepth(
+            index=index,
+            depth=np.asarray(e.depth, np.float32),
+            std=np.asarray(depth_std(state.probabilities, config), np.float32),
+            converged=bool(e.converged),
+            frames_fused=int(state.frames_fused),
         )
 
-    with tqdm(total=n, desc="frames", unit="frame", disable=not progress) as bar:  # closed on Ctrl-C too
+    # A finished keyframe's extraction runs in a worker thread while the loop maps the next frames:
+    # XLA:CPU runs an extraction's small per-step programs on about one core, and JAX releases the GIL
+    # while they run. At most ``workers`` wait at once (each holds its volume), in keyframe order; the
+    # results are the same programs' results as one after the other.
+    workers = os.cpu_count() or 1
+    pending: collections.deque = collections.deque()
+
+    def finish(pool):
+        while len(pending) >= workers:
+            keyframes.append(pending.popleft().result())
+        pending.append(pool.submit(keyframe_depth, state, index))
+
+    # The tqdm bar is closed on Ctrl-C too; the pool then waits for the (at most ``workers``) running solves.
+    with (
+        ThreadPoolExecutor(max_workers=workers) as pool,
+        tqdm(total=n, desc="frames", unit="frame", disable=not progress) as bar,
+    ):
         for i in range(n):
             bar.update(1)
             image = jnp.asarray(images[i], jnp.float32)
@@ -151,7 +168,7 @@ def reconstruct(
             if int(state.frames_fused) >= 1:
                 fraction = inlier_fraction(state, image, poses[i], intrinsics, config)
                 if needs_new_keyframe(fraction, config):
-                    finish()
+                    finish(pool)
                     state = init_keyframe(
                         image,
                         poses[i],
@@ -163,8 +180,10 @@ def reconstruct(
                     index = i
                     continue
             state = add_frame(state, image, poses[i], intrinsics, config)
-    if int(state.frames_fused) >= 1:
-        finish()
+        if int(state.frames_fused) >= 1:
+            finish(pool)
+        while pending:
+            keyframes.append(pending.popleft().result())
     return Reconstruction(keyframes, n, config, name)
 
 
