@@ -162,6 +162,8 @@ _fuse_frame = jit(_fused)
 
 
 def _checked_frame(state, image, world_from_camera, intrinsics, config, calibration):
+    """The checked arguments of a frame against a keyframe, in the order of the compiled functions:
+    (state, keyframe normalised, frame normalised, SE3 pose, intrinsics, config, calibration)."""
     check_state(state, config)
     check_intrinsics(intrinsics)
     image = _check_image(image, "image", config)
@@ -248,11 +250,8 @@ def inlier_fraction(
     A pixel is an inlier when its current (argmax) depth projects inside the frame, in front of the
     camera, with 3x3 SSD of normalised intensities below ``config.inlier_ssd``.
     """
-    check_state(state, config)
-    check_intrinsics(intrinsics)
-    image = _check_image(image, "image", config)
-    pose = as_pose(world_from_camera, "world_from_camera")
-    return _inlier_fraction(state, state.normalised, _normalise(image), pose, intrinsics, config)
+    *checked, _ = _checked_frame(state, image, world_from_camera, intrinsics, config, None)
+    return _inlier_fraction(*checked)
 
 
 def needs_new_keyframe(fraction, config: FusionConfig) -> bool:
