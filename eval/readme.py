@@ -153,13 +153,15 @@ def calibration_section(c: dict) -> list[str]:
     lines = [
         "### Likelihood calibration (`python -m train.calibrate_fusion`)",
         "",
-        f"Fitted on {', '.join(c['sources'])} (never TUM): {c['keyframes']['fit']} keyframes fitted, "
+        f"Fitted on {'; '.join(c['sources'])} (never TUM): {c['keyframes']['fit']} keyframes fitted, "
         f"{c['keyframes']['heldout']} held out, a keyframe every {c['every']} frames fused with the next "
         f"{c['following']}; {c['steps']} Adam steps; {c['wall_time_s'] / 60:.1f} min. Held-out GT NLL per "
-        "bin, averaged over 1..F fused frames (uniform = log K):",
+        "bin, averaged over 1..F fused frames (uniform = log K; pooled over the held-out pixels, and the "
+        "model stored is the one with the lowest fused NLL averaged over the sources, each once):",
         "",
-        "| model | fitted values | network | photometric | fused | fused L1-rel (held-out mapper runs) |",
-        "|---|---|---|---|---|---|",
+        "| model | fitted values | network | photometric | fused | fused, mean over sources "
+        "| fused L1-rel (held-out mapper runs) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name, r in c["candidates"].items():
         if not isinstance(r, dict) or "heldout_nll" not in r:
@@ -170,8 +172,42 @@ def calibration_section(c: dict) -> list[str]:
         mark = "**" if name == c["model"] else ""
         lines.append(
             f"| {mark}{name}{mark}{' (stored)' if mark else ''} | {values} | {nll['network']:.3f} | "
-            f"{nll['photometric']:.3f} | {mark}{nll['fused']:.3f}{mark} | {_num(l1)} |"
+            f"{nll['photometric']:.3f} | {nll['fused']:.3f} | "
+            f"{mark}{_num(nll.get('fused_source_mean'))}{mark} | {_num(l1)} |"
         )
+    study = c["candidates"].get("regulariser_study")
+    if study:
+        lams = sorted({k.rsplit("_", 1)[1] for k in study if k.startswith("normals_network_")}, key=float)
+        lines += [
+            "",
+            "Why TV beats the normal term (`--regulariser-study`): held-out L1-rel of the calibrated fused "
+            "volumes extracted with TV, and with the normal term on the network's normals or on normals "
+            f"from the GT depth (the network's are {study['normal_angle_deg']:.1f} degrees from them on "
+            "average):",
+            "",
+            "| regulariser | " + " | ".join(f"lambda {x}" for x in lams) + " |",
+            "|---|" + "---|" * len(lams),
+            "| normals, network | " + " | ".join(f"{study[f'normals_network_{x}']:.4f}" for x in lams) + " |",
+            "| normals, ground truth | " + " | ".join(f"{study[f'normals_gt_{x}']:.4f}" for x in lams) + " |",
+            f"| TV (lambda 100) | {study['tv']:.4f} |" + " |" * (len(lams) - 1),
+        ]
+    chosen = c["candidates"].get(c["model"], {}).get("heldout_nll", {})
+    if chosen.get("per_source"):
+        lines += [
+            "",
+            f"The stored model ({c['model']}) per held-out source, against the paper's model:",
+            "",
+            "| held-out source | network | photometric | fused | paper: network | photometric | fused |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        paper = c["candidates"]["paper"]["heldout_nll"].get("per_source", {})
+        for name, r in chosen["per_source"].items():
+            q = [paper.get(name, {}).get(k) for k in ("network", "photometric", "fused")]
+            lines.append(
+                f"| {name} | {r['network']:.3f} | {r['photometric']:.3f} | {r['fused']:.3f} | "
+                + " | ".join("-" if x is None else f"{x:.3f}" for x in q)
+                + " |"
+            )
     return lines + [""]
 
 

@@ -19,6 +19,7 @@ from ._calibration import calibrated_prior as calibrated_prior
 from ._calibration import calibrated_prior_log as calibrated_prior_log
 from ._calibration import frame_weight as frame_weight
 from ._calibration import fuse_warped as fuse_warped
+from ._calibration import parallax_weight as parallax_weight
 from ._camera import Intrinsics as Intrinsics
 from ._camera import as_pose as as_pose
 from ._camera import backproject as backproject
@@ -34,6 +35,7 @@ from ._image import normalise_image as normalise_image
 from ._kde import kde_log_pdf as kde_log_pdf
 from ._kde import kde_neg_log_pdf_curvature as kde_neg_log_pdf_curvature
 from ._kde import kde_pdf as kde_pdf
+from ._mapper import FrameLikelihood as FrameLikelihood
 from ._mapper import KeyframeState as KeyframeState
 from ._mapper import add_frame as add_frame
 from ._mapper import frame_log_likelihood as frame_log_likelihood
@@ -47,6 +49,7 @@ from ._occupancy import distribution_to_occupancy as distribution_to_occupancy
 from ._occupancy import occupancy_to_distribution as occupancy_to_distribution
 from ._occupancy import warp_distribution as warp_distribution
 from ._occupancy import warp_occupancy as warp_occupancy
+from ._photometric import epipolar_steps as epipolar_steps
 from ._photometric import normalised_cost_volume as normalised_cost_volume
 from ._photometric import patch_ssd as patch_ssd
 from ._photometric import photometric_cost_volume as photometric_cost_volume

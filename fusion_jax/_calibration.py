@@ -11,20 +11,25 @@ keyframe patch is compared with every frame, and a specular or occluded patch is
 
     prior:        q(k)    = (1 - alpha) softmax_k(log p_net(k) / tau) + alpha / K
     frame n:      l_n(k)  = (1 - eps) softmax_k(-SSD_nk / T) + eps / K          (invalid bins: neutral)
-    fusion:       log p(k) = log q(k) + gamma log p_warp(k) + sum_n w_n log l_n(k) + const,
-                  w_n = w (n + 1)^(-beta)
+    fusion:       log p(k) = log q(k) + gamma log p_warp(k) + sum_n w_n rho_n log l_n(k) + const,
+                  w_n = w (n + 1)^(-beta),   rho_n = s_n^2 / (s_n^2 + s0^2),   s_n = sum_k p(k) step_nk
 
 with n = 0 for the first reference frame fused into the keyframe. tau > 1 flattens an overconfident
 network, alpha bounds its log loss at log(K / alpha), eps bounds what one frame can rule out, and
 w, beta discount the frames' mutual dependence (beta = 0: a constant weight; beta = 1/2: 1 / sqrt(n + 1)),
 and gamma weights the previous keyframe's warped volume p_warp (which holds the same network's prior
-and the same scene's photometric evidence again).
+and the same scene's photometric evidence again). rho_n discounts a frame where the ray has too little
+parallax to tell its bins apart: step_nk is how many pixels of frame n one bin of depth moves the ray's
+projection (``epipolar_steps``), s_n its mean under the volume p being fused into (so the weight follows
+the depths the ray still believes in), and s0 (pixels, fitted) the parallax at which half the evidence
+counts. Below it, pose and timing errors of a pixel or less move the SSD minimum more than depth does,
+and a low SSD says nothing about depth (a nearly pure rotation, as in TUM fr1/rpy). s0 = 0: rho = 1.
 
 Every parameter is a float leaf of the pytree, so sweeping or differentiating them (``train/
 calibrate_fusion.py`` fits them with optax through these functions) never recompiles. ``paper()`` gives
-tau = 1, alpha = 0, T = 2 (``FusionConfig.photometric_temperature``), eps = 0, w = 1, beta = 0, gamma = 1:
-the paper's model. The mapper's default (``calibration=None``) runs the original code path, bit-identical
-to it.
+tau = 1, alpha = 0, T = 2 (``FusionConfig.photometric_temperature``), eps = 0, w = 1, beta = 0, gamma = 1,
+s0 = 0: the paper's model. The mapper's default (``calibration=None``) runs the original code path,
+bit-identical to it.
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ FIELDS = (
     "frame_weight",
     "frame_discount",
     "warp_weight",
+    "parallax_scale",
 )
 
 
@@ -59,6 +65,7 @@ class FusionCalibration(eqx.Module):
     frame_weight: Float[Array, ""]
     frame_discount: Float[Array, ""]
     warp_weight: Float[Array, ""]
+    parallax_scale: Float[Array, ""]
 
     def __init__(
         self,
@@ -69,6 +76,7 @@ class FusionCalibration(eqx.Module):
         frame_weight=1.0,
         frame_discount=0.0,
         warp_weight=1.0,
+        parallax_scale=0.0,
     ):
         self.prior_temperature = jnp.asarray(prior_temperature, jnp.float32)
         self.prior_uniform_weight = jnp.asarray(prior_uniform_weight, jnp.float32)
@@ -77,6 +85,7 @@ class FusionCalibration(eqx.Module):
         self.frame_weight = jnp.asarray(frame_weight, jnp.float32)
         self.frame_discount = jnp.asarray(frame_discount, jnp.float32)
         self.warp_weight = jnp.asarray(warp_weight, jnp.float32)
+        self.parallax_scale = jnp.asarray(parallax_scale, jnp.float32)
 
     @classmethod
     def paper(cls, config: FusionConfig | None = None) -> FusionCalibration:
@@ -99,7 +108,7 @@ class FusionCalibration(eqx.Module):
         return c
 
     def check(self) -> None:
-        """Raise ValueError unless tau, T, w > 0, alpha, eps in [0, 1) and beta >= 0 (concrete values)."""
+        """Raise ValueError unless tau, T, w, gamma > 0, alpha, eps in [0, 1) and beta, s0 >= 0 (concrete)."""
         v = self.to_dict()
         for k in ("prior_temperature", "photometric_temperature", "frame_weight", "warp_weight"):
             if not v[k] > 0:
@@ -107,8 +116,9 @@ class FusionCalibration(eqx.Module):
         for k in ("prior_uniform_weight", "photometric_outlier_weight"):
             if not 0.0 <= v[k] < 1.0:
                 raise ValueError(f"calibration {k} must be in [0, 1), got {v[k]}")
-        if not v["frame_discount"] >= 0:
-            raise ValueError(f"calibration frame_discount must be >= 0, got {v['frame_discount']}")
+        for k in ("frame_discount", "parallax_scale"):
+            if not v[k] >= 0:
+                raise ValueError(f"calibration {k} must be >= 0, got {v[k]}")
 
 
 def _mix_uniform(log_p: Float[Array, "*shape K"], weight: Float[ArrayLike, ""]) -> Float[Array, "*shape K"]:
@@ -150,6 +160,19 @@ def frame_weight(frame_index: Int[ArrayLike, ""], calibration: FusionCalibration
     return calibration.frame_weight * jnp.power(n + 1.0, -calibration.frame_discount)
 
 
+def parallax_weight(
+    probabilities: Float[ArrayLike, "*shape K"],
+    steps: Float[ArrayLike, "*shape K"],
+    parallax_scale: Float[ArrayLike, ""],
+) -> Float[Array, "*shape 1"]:
+    """rho = s^2 / (s^2 + s0^2) per ray, s = sum_k p(k) step_k its expected parallax per bin (pixels);
+    exactly 1 when s0 = 0 (both branches finite: no NaN gradients)."""
+    s2 = jnp.square(jnp.sum(probabilities * steps, axis=-1, keepdims=True))
+    s0 = jnp.asarray(parallax_scale, jnp.float32)
+    on = s0 > 0
+    return jnp.where(on, s2 / jnp.where(on, s2 + jnp.square(s0), 1.0), 1.0)
+
+
 def calibrated_photometric_log_likelihood(
     ssd: Float[ArrayLike, "*shape K"],
     valid: Bool[ArrayLike, "*shape K"],
@@ -170,4 +193,5 @@ __all__ = [
     "calibrated_prior_log",
     "frame_weight",
     "fuse_warped",
+    "parallax_weight",
 ]

@@ -24,6 +24,7 @@ from ._calibration import (
     calibrated_photometric_log_likelihood,
     calibrated_prior,
     fuse_warped,
+    parallax_weight,
 )
 from ._camera import Intrinsics, as_pose, check_intrinsics, relative_pose
 from ._checks import check_array
@@ -33,7 +34,7 @@ from ._extraction import argmax_depth
 from ._fusion import fuse, fuse_log_likelihood
 from ._image import normalise_image
 from ._occupancy import warp_distribution
-from ._photometric import normalised_cost_volume, patch_ssd, photometric_logits
+from ._photometric import epipolar_steps, normalised_cost_volume, patch_ssd, photometric_logits
 from ._prior import Prior
 
 
@@ -49,6 +50,27 @@ class KeyframeState(eqx.Module):
     probabilities: Float[Array, "H W K"]
     prior: Prior
     frames_fused: Int[Array, ""]
+
+
+class FrameLikelihood(eqx.Module):
+    """One reference frame's evidence about a keyframe's rays, as ``frame_log_likelihood`` makes it.
+
+    ``log_likelihood`` is log l(k) per bin (up to a per-ray constant). With a calibration whose
+    ``parallax_scale`` s0 is set, ``steps`` holds the parallax per bin (``epipolar_steps``, pixels), and
+    ``fuse_frame`` weighs the evidence of each ray by rho = s^2 / (s^2 + s0^2), s the mean step under the
+    volume it fuses into: the weight depends on that volume, the rest of the frame's evidence does not,
+    so one ``FrameLikelihood`` serves every volume of a keyframe. ``steps`` None: weight 1. (Shapes
+    (H, W, K) in the mapper; any (..., K) works, e.g. sampled pixels in ``train.calibrate_fusion``.)"""
+
+    log_likelihood: Float[Array, "*shape K"]
+    steps: Float[Array, "*shape K"] | None = None
+    parallax_scale: Float[Array, ""] | None = None
+
+    def log_likelihood_for(self, probabilities: Float[ArrayLike, "*shape K"]) -> Float[Array, "*shape K"]:
+        """rho log l(k): the log-likelihood that fusing into the volume ``probabilities`` multiplies in."""
+        if self.steps is None:
+            return self.log_likelihood
+        return parallax_weight(probabilities, self.steps, self.parallax_scale) * self.log_likelihood
 
 
 def _check_image(image, name: str, config: FusionConfig):
@@ -138,11 +160,16 @@ def _log_likelihood(state, keyframe_normalised, reference_normalised, pose, intr
     )
     if calibration is None:
         # Renormalisation per ray makes the likelihood's own normalisation redundant: fuse the logits.
-        return photometric_logits(ssd, valid, config)
-    return calibrated_photometric_log_likelihood(ssd, valid, state.frames_fused, calibration, config)
+        return FrameLikelihood(photometric_logits(ssd, valid, config))
+    log_l = calibrated_photometric_log_likelihood(ssd, valid, state.frames_fused, calibration, config)
+    steps = epipolar_steps(intrinsics, reference_from_keyframe, config)
+    return FrameLikelihood(log_l, steps, calibration.parallax_scale)
 
 
-def _fused(state, log_likelihood, config):
+def _fused(state, likelihood, config):
+    if not isinstance(likelihood, FrameLikelihood):  # a plain log-likelihood volume
+        likelihood = FrameLikelihood(likelihood)
+    log_likelihood = likelihood.log_likelihood_for(state.probabilities)
     probabilities = fuse_log_likelihood(state.probabilities, log_likelihood, config)
     return eqx.tree_at(
         lambda s: (s.probabilities, s.frames_fused), state, (probabilities, state.frames_fused + 1)
@@ -191,8 +218,8 @@ def add_frame(
     """Fuse one reference frame's photometric likelihood into the keyframe volume.
 
     ``calibration``: a ``FusionCalibration`` whose photometric part (temperature, outlier weight, frame
-    weight w (n + 1)^-beta for the keyframe's n-th frame) replaces softmax(-SSD / T); None (the default)
-    is the paper's likelihood with ``config.photometric_temperature``.
+    weight w (n + 1)^-beta for the keyframe's n-th frame, parallax weight rho per ray) replaces
+    softmax(-SSD / T); None (the default) is the paper's likelihood with ``config.photometric_temperature``.
 
     The same as ``fuse_frame(state, frame_log_likelihood(state, ...), config)``, in one compilation."""
     return _add_frame(*_checked_frame(state, image, world_from_camera, intrinsics, config, calibration))
@@ -206,28 +233,37 @@ def frame_log_likelihood(
     config: FusionConfig,
     *,
     calibration: FusionCalibration | None = None,
-) -> Float[Array, "H W K"]:
-    """The reference frame's photometric log-likelihood per bin, log l(k), that ``add_frame`` fuses.
+) -> FrameLikelihood:
+    """The reference frame's photometric evidence, a ``FrameLikelihood``, that ``add_frame`` fuses.
 
-    Up to a per-ray constant (fusion renormalises each ray): -SSD_k / T with the neutral value for
-    invalid bins, or with ``calibration`` the weighted mixture w_n log((1 - eps) softmax(-SSD / T) + eps / K).
-    It depends on the state only through the keyframe's image and pose and, with a calibration, the count
-    n of frames it has fused: volumes of one keyframe that fused the same frames (the ablations of
-    ``python -m eval``) can share it, one cost volume per frame instead of one per volume."""
+    Its log l(k) is, up to a per-ray constant (fusion renormalises each ray), -SSD_k / T with the
+    neutral value for invalid bins, or with ``calibration`` the weighted mixture
+    w_n log((1 - eps) softmax(-SSD / T) + eps / K), with the parallax per bin for the weight rho that
+    ``fuse_frame`` applies. It depends on the state only through the keyframe's image and pose and, with a
+    calibration, the count n of frames it has fused: volumes of one keyframe that fused the same frames
+    (the ablations of ``python -m eval``) can share it, one cost volume per frame instead of one per
+    volume."""
     return _frame_log_likelihood(
         *_checked_frame(state, image, world_from_camera, intrinsics, config, calibration)
     )
 
 
 def fuse_frame(
-    state: KeyframeState, log_likelihood: Float[ArrayLike, "H W K"], config: FusionConfig
+    state: KeyframeState, likelihood: FrameLikelihood | Float[ArrayLike, "H W K"], config: FusionConfig
 ) -> KeyframeState:
-    """p(k) proportional to p(k) l(k) per ray, and one more frame counted: ``add_frame``'s second half."""
+    """p(k) proportional to p(k) l(k)^rho per ray, and one more frame counted: ``add_frame``'s second half.
+
+    ``likelihood`` is a ``FrameLikelihood`` (rho from its parallax and this state's volume) or a plain
+    log l(k) volume (rho = 1)."""
     check_state(state, config)
-    log_likelihood = check_array(
-        log_likelihood, "log_likelihood", shape=(config.height, config.width, config.num_bins)
-    )
-    return _fuse_frame(state, log_likelihood, config)
+    shape = (config.height, config.width, config.num_bins)
+    if isinstance(likelihood, FrameLikelihood):
+        check_array(likelihood.log_likelihood, "likelihood.log_likelihood", shape=shape)
+        if likelihood.steps is not None:
+            check_array(likelihood.steps, "likelihood.steps", shape=shape)
+    else:
+        likelihood = check_array(likelihood, "likelihood", shape=shape)
+    return _fuse_frame(state, likelihood, config)
 
 
 @jit

@@ -109,6 +109,22 @@ def normalised_cost_volume(
     return patch_ssd(keyframe_normalised, reference_normalised, depth, intrinsics, reference_from_keyframe)
 
 
+def epipolar_steps(
+    intrinsics: Intrinsics, reference_from_keyframe: jaxlie.SE3, config: FusionConfig
+) -> Float[Array, "H W K"]:
+    """How far (in reference pixels) each keyframe pixel's projection moves from bin k to bin k + 1.
+
+    step_k(u) = || pi(T_rk d_{k+1} K^-1 u) - pi(T_rk d_k K^-1 u) ||, the parallax one bin of depth
+    makes (the last bin repeats its neighbour's); 0 where either depth is behind the reference camera.
+    A ray whose steps are far below a pixel cannot tell its bins apart, however low their SSD: it is
+    what ``FusionCalibration.parallax_scale`` weighs each frame's evidence by."""
+    depth = jnp.broadcast_to(bin_depths(config), (config.height, config.width, config.num_bins))
+    u, v, z = warp_coordinates(depth, intrinsics, reference_from_keyframe)
+    ahead = (z[..., 1:] > 1e-6) & (z[..., :-1] > 1e-6)
+    step = jnp.where(ahead, jnp.hypot(jnp.diff(u, axis=-1), jnp.diff(v, axis=-1)), 0.0)
+    return jnp.concatenate([step, step[..., -1:]], axis=-1)
+
+
 def photometric_logits(
     ssd: Float[ArrayLike, "*shape K"],
     valid: Bool[ArrayLike, "*shape K"],

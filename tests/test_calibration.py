@@ -2,6 +2,7 @@
 
 import jax
 import jax.numpy as jnp
+import jaxlie
 import numpy as np
 import pytest
 
@@ -63,19 +64,22 @@ def _synthetic_samples(true: fj.FusionCalibration, n=3000, frames=3, k=16, seed=
     prior = np.asarray(jax.nn.softmax(jnp.asarray(rng.normal(0, 2.0, (n, k)), jnp.float32)))
     ssd = rng.gamma(2.0, 3.0, (frames, n, k)).astype(np.float32)
     valid = np.ones((frames, n, k), bool)
-    log_p = np.asarray(fj.calibrated_prior_log(prior, true, CONFIG))
-    for f in range(frames):
-        log_p = log_p + np.asarray(
-            fj.calibrated_photometric_log_likelihood(
-                jnp.asarray(ssd[f]), jnp.asarray(valid[f]), f, true, CONFIG
-            )
+    # Parallax per bin from 0.03 to 30 px, a different scale per pixel and frame, falling with depth.
+    scale = np.exp(rng.uniform(np.log(0.03), np.log(30.0), (frames, n, 1)))
+    steps = (scale * np.linspace(2.0, 0.5, k)).astype(np.float32)
+    log_p = fj.calibrated_prior_log(prior, true, CONFIG)
+    for f in range(frames):  # the mapper's sequence: each frame weighted by the volume it fuses into
+        log_l = fj.calibrated_photometric_log_likelihood(
+            jnp.asarray(ssd[f]), jnp.asarray(valid[f]), f, true, CONFIG
         )
-    log_p = log_p.astype(np.float64)
+        evidence = fj.FrameLikelihood(log_l, jnp.asarray(steps[f]), true.parallax_scale)
+        log_p = jax.nn.log_softmax(log_p + evidence.log_likelihood_for(jnp.exp(log_p)), axis=-1)
+    log_p = np.asarray(log_p, np.float64)
     p = np.exp(log_p - log_p.max(-1, keepdims=True))
     cdf = np.cumsum(p / p.sum(-1, keepdims=True), axis=-1)
     gt_bin = np.minimum(np.sum(cdf < rng.uniform(size=(n, 1)), axis=-1), k - 1)  # inverse-CDF draws
     depths = np.asarray(fj.bin_depths(CONFIG))
-    return Samples(prior, ssd, valid, gt_bin.astype(np.int32), depths[gt_bin])
+    return Samples(prior, ssd, valid, steps, gt_bin.astype(np.int32), depths[gt_bin])
 
 
 def test_fit_recovers_known_temperatures():
@@ -100,3 +104,61 @@ def test_fit_recovers_known_temperatures():
         nll_summary(fitted, fresh, CONFIG)["fused_last"]
         < nll_summary(fj.FusionCalibration.paper(CONFIG), fresh, CONFIG)["fused_last"]
     )
+
+
+def test_fit_recovers_a_known_parallax_scale():
+    """Frames whose rays move less than s0 pixels per bin count less: the fit finds s0 (and T) again."""
+    true = fj.FusionCalibration(photometric_temperature=3.0, parallax_scale=2.0)
+    samples = _synthetic_samples(true, n=4000, seed=2)
+    fitted, history = fit_calibration(
+        samples,
+        CONFIG,
+        ("photometric_temperature", "parallax_scale"),
+        steps=150,
+        learning_rate=0.1,
+        loss_weights=(0.0, 0.0, 0.0),
+        last_fused_weight=1.0,
+    )
+    assert history[-1] < history[0]
+    assert float(fitted.parallax_scale) == pytest.approx(2.0, rel=0.25)
+    assert float(fitted.photometric_temperature) == pytest.approx(3.0, rel=0.15)
+
+
+def test_parallax_weight_hand_cases():
+    """rho = s^2 / (s^2 + s0^2) with s the volume's mean step: 1 at s0 = 0, 1/2 at s = s0, and a one-hot
+    volume reads its own bin's step."""
+    steps = jnp.asarray([[1.0, 2.0, 4.0, 8.0]])
+    one_hot = jnp.asarray([[0.0, 0.0, 1.0, 0.0]])
+    uniform = jnp.full((1, 4), 0.25)
+    assert float(fj.parallax_weight(one_hot, steps, 0.0)[0, 0]) == 1.0
+    assert float(fj.parallax_weight(one_hot, steps, 4.0)[0, 0]) == pytest.approx(0.5)
+    assert float(fj.parallax_weight(uniform, steps, 3.75)[0, 0]) == pytest.approx(0.5)  # mean step 3.75
+    assert float(fj.parallax_weight(one_hot, steps, 12.0)[0, 0]) == pytest.approx(16.0 / 160.0)
+    assert float(fj.parallax_weight(one_hot, 0.0 * steps, 1.0)[0, 0]) == 0.0
+    g = jax.grad(lambda s0: fj.parallax_weight(one_hot, steps, s0)[0, 0])(0.0)
+    assert np.isfinite(float(g))
+
+
+def test_epipolar_steps_hand_computed():
+    """A sideways translation t moves a pixel by f t (1 / d_k - 1 / d_{k+1}) from bin k to k + 1; a pure
+    rotation moves no pixel with depth, so it carries no depth evidence: a calibrated frame with a
+    parallax scale leaves the volume as it was."""
+    k = fj.Intrinsics(fx=27.0, fy=27.0, cx=15.5, cy=11.5)
+    d = np.asarray(fj.bin_depths(CONFIG), np.float64)
+    shift = jaxlie.SE3.from_translation(jnp.asarray([0.1, 0.0, 0.0]))
+    steps = np.asarray(fj.epipolar_steps(k, shift, CONFIG))
+    want = 27.0 * 0.1 * (1.0 / d[:-1] - 1.0 / d[1:])
+    np.testing.assert_allclose(steps[11, 15, :-1], want, rtol=1e-4)
+    assert steps[11, 15, -1] == steps[11, 15, -2]
+    turn = jaxlie.SE3.from_rotation(jaxlie.SO3.from_y_radians(0.05))
+    np.testing.assert_allclose(np.asarray(fj.epipolar_steps(k, turn, CONFIG)), 0.0, atol=1e-3)
+    rng = np.random.default_rng(3)
+    image = jnp.asarray(rng.uniform(size=(24, 32, 3)), jnp.float32)
+    logits = jnp.asarray(rng.normal(size=(24, 32, 16)), jnp.float32)
+    prior = fj.Prior(jax.nn.softmax(logits), fj.uniform_prior(CONFIG).normals, jnp.zeros((24, 32)))
+    cal = fj.FusionCalibration(parallax_scale=1.0)
+    state = fj.init_keyframe(image, np.eye(4), prior, CONFIG, calibration=cal)
+    rotated = fj.add_frame(state, jnp.roll(image, 2, axis=1), turn.inverse(), k, CONFIG, calibration=cal)
+    np.testing.assert_allclose(np.asarray(rotated.probabilities), np.asarray(state.probabilities), atol=1e-5)
+    moved = fj.add_frame(state, jnp.roll(image, 2, axis=1), shift.inverse(), k, CONFIG, calibration=cal)
+    assert float(jnp.max(jnp.abs(moved.probabilities - state.probabilities))) > 1e-2

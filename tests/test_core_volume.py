@@ -175,7 +175,9 @@ def test_add_frame_is_frame_log_likelihood_then_fuse_frame(calibrated):
     img = jnp.asarray(rng.uniform(size=(24, 32, 3)), jnp.float32)
     ref = jnp.asarray(np.roll(np.asarray(img), 1, axis=1))
     cal = (
-        fj.FusionCalibration(photometric_temperature=1.5, frame_weight=0.8, frame_discount=1.0)
+        fj.FusionCalibration(
+            photometric_temperature=1.5, frame_weight=0.8, frame_discount=1.0, parallax_scale=0.7
+        )
         if calibrated
         else None
     )
@@ -190,8 +192,15 @@ def test_add_frame_is_frame_log_likelihood_then_fuse_frame(calibrated):
         assert int(got.frames_fused) == int(want.frames_fused) == int(state.frames_fused) + 1
         assert_valid_volume(got.probabilities)
         state = got
-    with pytest.raises(ValueError, match="log_likelihood"):
-        fj.fuse_frame(state, log_l[:, :, :8], cfg)
+    assert (log_l.steps is not None) == calibrated  # the parallax weight needs the calibration's s0
+    with pytest.raises(ValueError, match="likelihood.log_likelihood"):
+        fj.fuse_frame(state, fj.FrameLikelihood(log_l.log_likelihood[:, :, :8]), cfg)
+    with pytest.raises(ValueError, match="likelihood: got shape"):
+        fj.fuse_frame(state, log_l.log_likelihood[:, :, :8], cfg)
+    # A plain log-likelihood volume is fused as it is (rho = 1).
+    plain = fj.fuse_frame(state, log_l.log_likelihood, cfg).probabilities
+    want = fj.fuse_log_likelihood(state.probabilities, log_l.log_likelihood, cfg)
+    np.testing.assert_allclose(plain, want, rtol=1e-6, atol=1e-9)
 
 
 @pytest.mark.parametrize("shape", [(), (3,), (2, 5)])

@@ -71,3 +71,31 @@ def test_fusion_calibration_uses_only_frames_the_network_never_trained_on(tmp_pa
     assert held_out_frames(frames, tmp_path / "kitchen" / ".." / "kitchen", meta) == ([18, 19], 18)
     assert held_out_frames(frames, tmp_path / "corridor", meta) == (frames, 0)  # never trained on
     assert held_out_frames(frames, tmp_path / "kitchen", {}) == (frames, 0)
+
+
+def test_unseen_scene_sources_and_equal_shares(tmp_path):
+    """--unseen-network adds only sequences that checkpoint never trained on, and the fit set takes an
+    equal share of pixels from each source however many keyframes it has."""
+    from train.calibrate_fusion import Samples, _fit_set, trained_on
+
+    (tmp_path / "kitchen").mkdir()
+    meta = {"training_data": [{"kind": "7scenes", "source": str(tmp_path / "kitchen"), "train_frames": 18}]}
+    assert trained_on(tmp_path / "kitchen", meta)
+    assert not trained_on(tmp_path / "corridor", meta)
+    assert not trained_on(tmp_path / "kitchen", {"training_data": [{"kind": "synthetic", "source": "16"}]})
+
+    def part(n, value):
+        k = 4
+        return Samples(
+            np.full((n, k), value, np.float32),
+            np.zeros((2, n, k), np.float32),
+            np.ones((2, n, k), bool),
+            np.ones((2, n, k), np.float32),
+            np.zeros(n, np.int32),
+            np.ones(n, np.float32),
+        )
+
+    parts = [part(100, 1.0)] * 9 + [part(100, 2.0)]  # a long source (900 px) and a short one (100 px)
+    fit = _fit_set(parts, ["long"] * 9 + ["short"], 200)
+    assert len(fit.gt) == 200 and fit.ssd.shape == (2, 200, 4) and fit.steps.shape == (2, 200, 4)
+    assert np.sum(fit.prior[:, 0] == 1.0) == 100 and np.sum(fit.prior[:, 0] == 2.0) == 100

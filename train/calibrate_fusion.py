@@ -21,7 +21,11 @@ keyframe (the parameters only enter after the cost volume), with the shipped net
 The last ``--holdout`` fraction of each sequence's keyframes is held out: the report gives their NLL,
 coverage and the L1-rel of full-resolution mapper runs (argmax and normal-regularised extraction) before
 (the paper's model) and after. Several frame-dependence models are fitted and the one with the lowest
-held-out fused NLL is stored under ``fusion_calibration`` in the checkpoint's metadata (atomically).
+held-out fused NLL, averaged over the sources (each source once, as each gets an equal share of the fit
+pixels), is stored under ``fusion_calibration`` in the checkpoint's metadata (atomically).
+
+``--unseen-network CKPT`` adds sources for a scene the shipped network trained on no frame of (as TUM
+is for it): another checkpoint of the same lineage on the sequences it never saw, every frame.
 """
 
 from __future__ import annotations
@@ -45,7 +49,14 @@ from fusion_jax._calibration import FIELDS
 from fusion_jax.data import DataError, atomic_file, load_dvmvs, load_sevenscenes
 from fusion_jax.network import CheckpointError, PriorNetwork, load_checkpoint, save_checkpoint
 
-POSITIVE = ("prior_temperature", "photometric_temperature", "frame_weight", "frame_discount", "warp_weight")
+POSITIVE = (
+    "prior_temperature",
+    "photometric_temperature",
+    "frame_weight",
+    "frame_discount",
+    "warp_weight",
+    "parallax_scale",
+)
 UNIT = ("prior_uniform_weight", "photometric_outlier_weight")
 # Which parameters each candidate model fits (the rest stay at the paper's values).
 MODELS = {
@@ -70,17 +81,27 @@ MODELS = {
         "photometric_outlier_weight",
         "frame_discount",
     ),
-    "mixtures+weight+discount": tuple(f for f in FIELDS if f != "warp_weight"),  # all but gamma
+    "mixtures+weight+discount": (
+        "prior_temperature",
+        "prior_uniform_weight",
+        "photometric_temperature",
+        "photometric_outlier_weight",
+        "frame_weight",
+        "frame_discount",
+    ),
+    "mixtures+weight+discount+parallax": tuple(f for f in FIELDS if f != "warp_weight"),  # all but gamma
 }
 
 
 @dataclasses.dataclass
 class Samples:
-    """Pixels of many keyframes stacked: prior (P, K), ssd and valid (F, P, K), the GT bin (P,)."""
+    """Pixels of many keyframes stacked: prior (P, K), ssd, valid and the parallax per bin (F, P, K),
+    the GT bin (P,)."""
 
     prior: np.ndarray
     ssd: np.ndarray
     valid: np.ndarray
+    steps: np.ndarray  # fj.epipolar_steps of each frame at the pixels
     gt_bin: np.ndarray
     gt: np.ndarray
     warped: np.ndarray | None = None  # (P, K): the previous keyframe's volume warped here, if any
@@ -93,6 +114,7 @@ class Samples:
             np.concatenate([p.prior for p in parts]),
             np.concatenate([p.ssd for p in parts], axis=1),
             np.concatenate([p.valid for p in parts], axis=1),
+            np.concatenate([p.steps for p in parts], axis=1),
             np.concatenate([p.gt_bin for p in parts]),
             np.concatenate([p.gt for p in parts]),
             None if any(w is None for w in warped) else np.concatenate(warped),
@@ -104,14 +126,18 @@ class Samples:
             return self
         i = np.sort(np.random.default_rng(seed).choice(n, count, replace=False))
         w = None if self.warped is None else self.warped[i]
-        return Samples(self.prior[i], self.ssd[:, i], self.valid[:, i], self.gt_bin[i], self.gt[i], w)
+        return Samples(
+            self.prior[i], self.ssd[:, i], self.valid[:, i], self.steps[:, i], self.gt_bin[i], self.gt[i], w
+        )
 
 
 @functools.partial(jax.jit, static_argnums=5)
 def _cost_volume(keyframe, reference, world_from_keyframe, world_from_reference, intrinsics, config):
+    """(SSD, valid, parallax per bin) of one frame against the keyframe, as the mapper computes them."""
     se3 = jaxlie.SE3.from_matrix
     rel = fj.relative_pose(se3(world_from_keyframe), se3(world_from_reference))
-    return fj.photometric_cost_volume(keyframe, reference, intrinsics, rel, config)
+    ssd, valid = fj.photometric_cost_volume(keyframe, reference, intrinsics, rel, config)
+    return ssd, valid, fj.epipolar_steps(intrinsics, rel, config)
 
 
 @functools.partial(jax.jit, static_argnums=4)
@@ -150,18 +176,20 @@ def keyframe_samples(frames, start, following, prior_probabilities, config, pixe
         return None
     pick = rng.choice(len(ys), pixels, replace=False)
     ys, xs = ys[pick], xs[pick]
-    ssds, valids = [], []
+    ssds, valids, steps = [], [], []
     for f in frames[start + 1 : start + 1 + following]:
-        ssd, valid = _cost_volume(
+        ssd, valid, step = _cost_volume(
             kf.image, f.image, kf.world_from_camera, f.world_from_camera, kf.intrinsics, config
         )
         ssds.append(np.asarray(ssd)[ys, xs])
         valids.append(np.asarray(valid)[ys, xs])
+        steps.append(np.asarray(step)[ys, xs])
     gt = kf.depth[ys, xs]
     return Samples(
         np.asarray(prior_probabilities)[ys, xs],
         np.stack(ssds),
         np.stack(valids),
+        np.stack(steps),
         np.asarray(fj.depth_to_bin(gt, config)),
         gt,
         pixels=(ys, xs),
@@ -172,23 +200,25 @@ def volumes(cal: fj.FusionCalibration, s, config: fj.FusionConfig):
     """Log-probabilities of the GT bin: prior (P,), photometric-only and fused after each frame (F, P).
 
     Runs exactly the mapper's arithmetic: init_keyframe's calibrated prior, then per frame n
-    fuse_log_likelihood(volume, calibrated_photometric_log_likelihood(SSD_n, valid_n, n))."""
-    prior, ssd, valid, gt_bin = s[:4]
+    fuse_log_likelihood(volume, rho log l_n), with log l_n = calibrated_photometric_log_likelihood(SSD_n,
+    valid_n, n) and rho the parallax weight of the volume it fuses into (``FrameLikelihood``)."""
+    prior, ssd, valid, steps, gt_bin = s[:5]
     q = fj.calibrated_prior(prior / jnp.sum(prior, -1, keepdims=True), cal, config)
-    if len(s) > 4:  # the previous keyframe's warped volume, as init_keyframe(previous=...) fuses it
-        q = fj.fuse_warped(q, s[4], cal, config)
+    if len(s) > 5:  # the previous keyframe's warped volume, as init_keyframe(previous=...) fuses it
+        q = fj.fuse_warped(q, s[5], cal, config)
     uniform = jnp.full_like(q, 1.0 / config.num_bins)
 
     def step(carry, inputs):
         fused, photo = carry
-        n, ssd_n, valid_n = inputs
+        n, ssd_n, valid_n, steps_n = inputs
         log_l = fj.calibrated_photometric_log_likelihood(ssd_n, valid_n, n, cal, config)
-        fused = fj.fuse_log_likelihood(fused, log_l, config)
-        photo = fj.fuse_log_likelihood(photo, log_l, config)
+        evidence = fj.FrameLikelihood(log_l, steps_n, cal.parallax_scale)
+        fused = fj.fuse_log_likelihood(fused, evidence.log_likelihood_for(fused), config)
+        photo = fj.fuse_log_likelihood(photo, evidence.log_likelihood_for(photo), config)
         return (fused, photo), (pick(fused, gt_bin), pick(photo, gt_bin))
 
     frames = jnp.arange(ssd.shape[0])
-    _, (fused, photo) = jax.lax.scan(step, (q, uniform), (frames, ssd, valid))
+    _, (fused, photo) = jax.lax.scan(step, (q, uniform), (frames, ssd, valid, steps))
     return pick(q, gt_bin), photo, fused
 
 
@@ -209,7 +239,7 @@ def nll_summary(cal, s: Samples, config) -> dict[str, float]:
 
 
 def _arrays(s: Samples):
-    out = (jnp.asarray(s.prior), jnp.asarray(s.ssd), jnp.asarray(s.valid), jnp.asarray(s.gt_bin))
+    out = tuple(jnp.asarray(x) for x in (s.prior, s.ssd, s.valid, s.steps, s.gt_bin))
     return out + ((jnp.asarray(s.warped),) if s.warped is not None else ())
 
 
@@ -219,6 +249,8 @@ def _to_raw(cal: fj.FusionCalibration, free) -> dict[str, jax.Array]:
         v = jnp.asarray(getattr(cal, k), jnp.float32)
         if k == "frame_discount":
             v = jnp.maximum(v, 0.05)  # start off the boundary beta = 0
+        if k == "parallax_scale":
+            v = jnp.maximum(v, 0.5)  # start off the boundary s0 = 0 (half a pixel)
         if k in UNIT:
             v = jnp.clip(v, 1e-2, 0.999)  # start off the boundary 0
         raw[k] = jnp.log(v) if k in POSITIVE else jnp.log(v) - jnp.log1p(-v)
@@ -290,9 +322,19 @@ def held_out_frames(frames, folder, metadata: dict):
     return frames, 0
 
 
-def load_sources(args, config, metadata: dict | None = None):
-    """(name, frames) of each calibration sequence (never TUM): the frames the network did not train on."""
-    metadata = metadata or {}
+def trained_on(folder, metadata: dict) -> bool:
+    """Whether the checkpoint's ``training_data`` records any frame of ``folder``."""
+    here = Path(folder).resolve()
+    return any(
+        src.get("kind") != "synthetic" and Path(src["source"]).resolve() == here
+        for src in metadata.get("training_data", [])
+    )
+
+
+def load_sources(args, config, network: PriorNetwork, unseen: list[tuple[str, PriorNetwork]] = ()):
+    """(name, frames, network) of each calibration sequence (never TUM): the frames ``network`` did not
+    train on, and for each of the ``unseen`` (label, network) pairs every frame of the sequences that
+    network never saw at all (an unseen scene, as TUM is for the shipped network)."""
     sources = []
     for folder, reader, label in (
         (args.hololens, load_dvmvs, "hololens/dvmvs_000"),
@@ -300,9 +342,13 @@ def load_sources(args, config, metadata: dict | None = None):
     ):
         if not folder:
             continue
-        frames, start = held_out_frames(reader(folder, config=config).frames, folder, metadata)
-        sources.append((f"{label} frames {start}-{start + len(frames) - 1}", frames))
-    for name, _ in sources:
+        every = reader(folder, config=config).frames
+        frames, start = held_out_frames(every, folder, network.metadata)
+        sources.append((f"{label} frames {start}-{start + len(frames) - 1}", frames, network))
+        for name, other in unseen:
+            if not trained_on(folder, other.metadata):
+                sources.append((f"{label} frames 0-{len(every) - 1}, {name} (unseen scene)", every, other))
+    for name, *_ in sources:
         if "tum" in name.lower():
             raise DataError(f"{name}: TUM sequences are for evaluation only, never for calibration")
     return sources
@@ -371,11 +417,12 @@ def regulariser_study(frames, start, following, prior, config, cal) -> dict[str,
     return out
 
 
-def _collect(sources, network, config, args, log, t0):
-    """Sample every keyframe of every source: (fit Samples, held-out Samples, held-out (source, start))."""
+def _collect(sources, config, args, log, t0):
+    """Sample every keyframe of every source: (fit Samples, held-out Samples, held-out (source, start)),
+    with the source name of each fit part."""
     rng = np.random.default_rng(0)
-    fit_parts, held_parts, held_index = [], [], []
-    for name, frames in sources:
+    fit_parts, fit_sources, held_parts, held_index = [], [], [], []
+    for name, frames, network in sources:
         starts = list(range(0, len(frames) - args.following, args.every))
         n_held = max(1, int(round(args.holdout * len(starts))))
         for j, start in enumerate(starts):
@@ -383,22 +430,42 @@ def _collect(sources, network, config, args, log, t0):
             s = keyframe_samples(frames, start, args.following, prior.probabilities, config, args.pixels, rng)
             if s is None:
                 continue
-            held = j >= len(starts) - n_held
-            (held_parts if held else fit_parts).append(s)
-            if held:
+            s = dataclasses.replace(s, pixels=None)
+            if j >= len(starts) - n_held:
+                held_parts.append(s)
                 held_index.append((name, start))
+            else:
+                fit_parts.append(s)
+                fit_sources.append(name)
         log(f"{name}: {len(starts)} keyframes ({n_held} held out), {time.perf_counter() - t0:.0f} s")
-    return fit_parts, held_parts, held_index
+    return fit_parts, fit_sources, held_parts, held_index
 
 
-def _save_cache(path: Path, fit_parts, held_parts, held_index):
+def _fit_set(fit_parts, fit_sources, count: int) -> Samples:
+    """``count`` fit pixels, an equal share from each source (so a long sequence does not outvote the
+    others)."""
+    names = list(dict.fromkeys(fit_sources))
+    share = count // len(names)
+    return Samples.concatenate(
+        [
+            Samples.concatenate([p for p, n in zip(fit_parts, fit_sources, strict=True) if n == name]).subset(
+                share, seed=i
+            )
+            for i, name in enumerate(names)
+        ]
+    )
+
+
+def _save_cache(path: Path, fit_parts, fit_sources, held_parts, held_index):
     arrays = {}
     for tag, parts in (("fit", fit_parts), ("held", held_parts)):
         for i, s in enumerate(parts):
             for f in dataclasses.fields(Samples):
                 if f.name != "pixels" and getattr(s, f.name) is not None:
                     arrays[f"{tag}{i}_{f.name}"] = getattr(s, f.name)
-    meta = json.dumps({"fit": len(fit_parts), "held": len(held_parts), "held_index": held_index})
+    meta = json.dumps(
+        {"fit": len(fit_parts), "fit_sources": fit_sources, "held": len(held_parts), "held_index": held_index}
+    )
     with atomic_file(path) as tmp:
         np.savez(tmp, meta=np.array(meta), **arrays)
 
@@ -411,7 +478,12 @@ def _load_cache(path: Path):
         names = [f.name for f in dataclasses.fields(Samples) if f.name != "pixels"]
         return [Samples(**{k: z[f"{tag}{i}_{k}"] for k in names if f"{tag}{i}_{k}" in z}) for i in range(n)]
 
-    return parts("fit", meta["fit"]), parts("held", meta["held"]), [tuple(x) for x in meta["held_index"]]
+    return (
+        parts("fit", meta["fit"]),
+        meta["fit_sources"],
+        parts("held", meta["held"]),
+        [tuple(x) for x in meta["held_index"]],
+    )
 
 
 def fit_warp(args, network, ckpt, sources, config, log) -> int:
@@ -420,24 +492,37 @@ def fit_warp(args, network, ckpt, sources, config, log) -> int:
     stored = dict(ckpt.metadata.get("fusion_calibration", {}))
     base = network.fusion_calibration or fj.FusionCalibration.paper(config)
     rng = np.random.default_rng(1)
-    fit_parts, held_parts = [], []
+    fit_parts, fit_sources, held_parts = [], [], []
     t0 = time.perf_counter()
-    for name, frames in sources:
+    for name, frames, source_network in sources:
         starts = list(range(0, len(frames) - args.following, args.every))
         n_held = max(1, int(round(args.holdout * len(starts))))
         for j in range(1, len(starts)):
             s = warp_samples(
-                frames, starts[j], starts[j - 1], args.following, network, config, base, args.pixels, rng
+                frames,
+                starts[j],
+                starts[j - 1],
+                args.following,
+                source_network,
+                config,
+                base,
+                args.pixels,
+                rng,
             )
-            if s is not None:
-                (held_parts if j >= len(starts) - n_held else fit_parts).append(s)
+            if s is None:
+                continue
+            if j >= len(starts) - n_held:
+                held_parts.append(s)
+            else:
+                fit_parts.append(s)
+                fit_sources.append(name)
         log(f"{name}: {len(starts) - 1} keyframe pairs, {time.perf_counter() - t0:.0f} s")
-    fit = Samples.concatenate(fit_parts).subset(args.fit_pixels)
+    fit = _fit_set(fit_parts, fit_sources, args.fit_pixels)
     held = Samples.concatenate(held_parts)
     fitted, history = fit_calibration(
         fit, config, ("warp_weight",), init=base, steps=args.steps, loss_weights=(1.0, 0.0, 0.0), log=log
     )
-    no_warp = Samples(held.prior, held.ssd, held.valid, held.gt_bin, held.gt)
+    no_warp = dataclasses.replace(held, warped=None)
     result = {
         "warp_weight": float(fitted.warp_weight),
         "fit_loss": [history[0], history[-1]],
@@ -480,6 +565,14 @@ def main(argv=None) -> int:
         "--warp-only", action="store_true", help="fit only the warp weight of the stored calibration"
     )
     p.add_argument("--dry-run", action="store_true", help="fit and report, but do not write the checkpoint")
+    p.add_argument(
+        "--unseen-network",
+        action="append",
+        default=[],
+        metavar="CKPT",
+        help="another checkpoint of the lineage: its priors on the sequences it never trained on join the "
+        "fit as unseen-scene sources (repeatable)",
+    )
     args = p.parse_args(argv)
 
     def log(msg):
@@ -491,7 +584,12 @@ def main(argv=None) -> int:
         network = PriorNetwork(ckpt)
         config = fj.FusionConfig()
         network.check_config(config)
-        sources = load_sources(args, config, ckpt.metadata)
+        unseen = []
+        for path in args.unseen_network:
+            other = PriorNetwork(load_checkpoint(path))
+            other.check_config(config)
+            unseen.append((Path(path).name, other))
+        sources = load_sources(args, config, network, unseen)
     except (CheckpointError, DataError, OSError) as e:
         print(f"python -m train.calibrate_fusion: error: {e}", file=sys.stderr)
         return 2
@@ -500,20 +598,31 @@ def main(argv=None) -> int:
     lambda_normal = float(ckpt.metadata.get("lambda_normal", fj.NormalRegulariser.paper_weight))
     cache = Path(args.cache) if args.cache else None
     if cache is not None and cache.is_file():  # resume: the SSD samples are the slow part
-        fit_parts, held_parts, held_index = _load_cache(cache)
+        fit_parts, fit_sources, held_parts, held_index = _load_cache(cache)
         log(f"samples from {cache}")
     else:
-        fit_parts, held_parts, held_index = _collect(sources, network, config, args, log, t0)
+        fit_parts, fit_sources, held_parts, held_index = _collect(sources, config, args, log, t0)
         if cache is not None:
-            _save_cache(cache, fit_parts, held_parts, held_index)
-    frames_of = dict(sources)
-    held_keyframes = [(n, frames_of[n], start) for n, start in held_index]
-    fit_all, held = Samples.concatenate(fit_parts), Samples.concatenate(held_parts)
-    fit = fit_all.subset(args.fit_pixels)
-    log(f"fit pixels {len(fit.gt)} (of {len(fit_all.gt)}), held-out pixels {len(held.gt)}")
+            _save_cache(cache, fit_parts, fit_sources, held_parts, held_index)
+    source_of = {name: (frames, net) for name, frames, net in sources}
+    held_keyframes = [(n, *source_of[n], start) for n, start in held_index]
+    held = Samples.concatenate(held_parts)
+    held_by_source = {
+        name: Samples.concatenate([p for p, (n, _) in zip(held_parts, held_index, strict=True) if n == name])
+        for name in dict.fromkeys(n for n, _ in held_index)
+    }
+    fit = _fit_set(fit_parts, fit_sources, args.fit_pixels)
+    log(
+        f"fit pixels {len(fit.gt)} (equal shares of {len(set(fit_sources))} sources), held-out {len(held.gt)}"
+    )
+
+    def scores(cal):
+        out = nll_summary(cal, held, config)
+        out["per_source"] = {n: nll_summary(cal, h, config) for n, h in held_by_source.items()}
+        return out
 
     paper = fj.FusionCalibration.paper(config)
-    report = {"paper": {"values": paper.to_dict(), "heldout_nll": nll_summary(paper, held, config)}}
+    report = {"paper": {"values": paper.to_dict(), "heldout_nll": scores(paper)}}
     log("paper: " + json.dumps(report["paper"]["heldout_nll"]))
     for model in args.models.split(","):
         log(f"fitting {model}")
@@ -522,17 +631,23 @@ def main(argv=None) -> int:
             "values": cal.to_dict(),
             "fit_loss": [history[0], history[-1]],
             "fit_nll": nll_summary(cal, fit, config),
-            "heldout_nll": nll_summary(cal, held, config),
+            "heldout_nll": scores(cal),
         }
         log(f"{model}: held-out " + json.dumps(report[model]["heldout_nll"]))
     candidates = [m for m in report if m != "paper"]
-    best = min(candidates, key=lambda m: report[m]["heldout_nll"]["fused"])
+
+    def balanced(m):  # each source counts once, as in the fit (not by how many keyframes it has)
+        return float(np.mean([r["fused"] for r in report[m]["heldout_nll"]["per_source"].values()]))
+
+    for m in report:
+        report[m]["heldout_nll"]["fused_source_mean"] = balanced(m)
+    best = min(candidates, key=balanced)
     chosen = fj.FusionCalibration.from_dict(report[best]["values"])
     log(f"chosen: {best} " + json.dumps(chosen.to_dict()))
     if not args.no_l1:
         rows = {"paper": [], best: []}
-        for _name, frames, start in held_keyframes:
-            prior = network.predict(frames[start].image, frames[start].intrinsics)
+        for _name, frames, net, start in held_keyframes:
+            prior = net.predict(frames[start].image, frames[start].intrinsics)
             rows["paper"].append(mapper_l1(frames, start, args.following, prior, config, None, lambda_normal))
             rows[best].append(mapper_l1(frames, start, args.following, prior, config, chosen, lambda_normal))
         for m, r in rows.items():
@@ -550,18 +665,18 @@ def main(argv=None) -> int:
                 frames,
                 start,
                 args.following,
-                network.predict(frames[start].image, frames[start].intrinsics),
+                net.predict(frames[start].image, frames[start].intrinsics),
                 config,
                 chosen,
             )
-            for _name, frames, start in held_keyframes
+            for _name, frames, net, start in held_keyframes
         ]
         report["regulariser_study"] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
         log("regulariser study (held-out, calibrated fused): " + json.dumps(report["regulariser_study"]))
     summary = {
         "model": best,
         "values": chosen.to_dict(),
-        "sources": [n for n, _ in sources],
+        "sources": [n for n, *_ in sources],
         "keyframes": {"fit": len(fit_parts), "heldout": len(held_parts)},
         "every": args.every,
         "following": args.following,

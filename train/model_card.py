@@ -203,8 +203,9 @@ def render_card(meta: dict, comparison: dict) -> str:
             for k, v in meta.get("calibration", {}).get("lambda_grid_l1_rel", {}).items()
         )
         + ").",
-        "- Fusion likelihood calibration (`python -m train.calibrate_fusion`, fitted on real non-TUM frames "
-        f"the network did not train on: {', '.join(cal.get('fit', {}).get('sources', [])) or 'none'}): "
+        "- Fusion likelihood calibration (`python -m train.calibrate_fusion`, fitted on real non-TUM frames, "
+        "each with the priors of a network that did not train on it (this one, or the one a source names): "
+        f"{'; '.join(cal.get('fit', {}).get('sources', [])) or 'none'}): "
         + ", ".join(f"{k} {_fmt(v)}" for k, v in cal.items() if k not in ("fit", "model", "warp_fit"))
         + (f" (model {cal['model']})." if "model" in cal else "."),
         "",
