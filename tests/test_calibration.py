@@ -82,46 +82,38 @@ def _synthetic_samples(true: fj.FusionCalibration, n=3000, frames=3, k=16, seed=
     return Samples(prior, ssd, valid, steps, gt_bin.astype(np.int32), depths[gt_bin])
 
 
-def test_fit_recovers_known_temperatures():
-    true = fj.FusionCalibration(prior_temperature=2.5, photometric_temperature=6.0)
-    samples = _synthetic_samples(true)
+@pytest.mark.parametrize(
+    "true, n, seed",
+    [
+        (fj.FusionCalibration(prior_temperature=2.5, photometric_temperature=6.0), 3000, 0),
+        # Frames whose rays move less than s0 pixels per bin count less: the fit finds s0 again.
+        (fj.FusionCalibration(photometric_temperature=3.0, parallax_scale=2.0), 4000, 2),
+    ],
+    ids=["temperatures", "parallax_scale"],
+)
+def test_fit_recovers_known_values(true, n, seed):
+    free = tuple(k for k, v in true.to_dict().items() if v != fj.FusionCalibration().to_dict()[k])
+    samples = _synthetic_samples(true, n=n, seed=seed)
     # Only the last fused volume's NLL is the likelihood of these GT draws: fit it alone.
     fitted, history = fit_calibration(
         samples,
         CONFIG,
-        ("prior_temperature", "photometric_temperature"),
+        free,
         steps=150,
         learning_rate=0.1,
         loss_weights=(0.0, 0.0, 0.0),
         last_fused_weight=1.0,
     )
     assert history[-1] < history[0]
-    assert float(fitted.prior_temperature) == pytest.approx(2.5, rel=0.15)
-    assert float(fitted.photometric_temperature) == pytest.approx(6.0, rel=0.15)
+    for k in free:
+        tolerance = 0.25 if k == "parallax_scale" else 0.15
+        assert float(getattr(fitted, k)) == pytest.approx(float(getattr(true, k)), rel=tolerance), k
     # The truth scores better than the paper's values on fresh draws.
-    fresh = _synthetic_samples(true, seed=1)
+    fresh = _synthetic_samples(true, n=n, seed=seed + 1)
     assert (
         nll_summary(fitted, fresh, CONFIG)["fused_last"]
         < nll_summary(fj.FusionCalibration.paper(CONFIG), fresh, CONFIG)["fused_last"]
     )
-
-
-def test_fit_recovers_a_known_parallax_scale():
-    """Frames whose rays move less than s0 pixels per bin count less: the fit finds s0 (and T) again."""
-    true = fj.FusionCalibration(photometric_temperature=3.0, parallax_scale=2.0)
-    samples = _synthetic_samples(true, n=4000, seed=2)
-    fitted, history = fit_calibration(
-        samples,
-        CONFIG,
-        ("photometric_temperature", "parallax_scale"),
-        steps=150,
-        learning_rate=0.1,
-        loss_weights=(0.0, 0.0, 0.0),
-        last_fused_weight=1.0,
-    )
-    assert history[-1] < history[0]
-    assert float(fitted.parallax_scale) == pytest.approx(2.0, rel=0.25)
-    assert float(fitted.photometric_temperature) == pytest.approx(3.0, rel=0.15)
 
 
 def test_parallax_weight_hand_cases():

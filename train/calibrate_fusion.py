@@ -81,14 +81,7 @@ MODELS = {
         "photometric_outlier_weight",
         "frame_discount",
     ),
-    "mixtures+weight+discount": (
-        "prior_temperature",
-        "prior_uniform_weight",
-        "photometric_temperature",
-        "photometric_outlier_weight",
-        "frame_weight",
-        "frame_discount",
-    ),
+    "mixtures+weight+discount": tuple(f for f in FIELDS if f not in ("warp_weight", "parallax_scale")),
     "mixtures+weight+discount+parallax": tuple(f for f in FIELDS if f != "warp_weight"),  # all but gamma
 }
 
