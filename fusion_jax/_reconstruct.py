@@ -33,6 +33,7 @@ import numpy as np
 from jaxtyping import Bool, Float, UInt8
 from tqdm import tqdm
 
+from ._calibration import FusionCalibration
 from ._camera import Intrinsics, as_pose
 from ._config import FusionConfig
 from ._extraction import DEFAULT_SOLVER, Init, extract_depth
@@ -69,11 +70,15 @@ class Reconstruction:
     prior: str
 
 
-def shipped_network_prior(config: FusionConfig | None = None) -> tuple[PriorFn, FusionConfig, float]:
-    """The shipped network as a prior function, ``config`` (default: FusionConfig()) and its λ.
+def shipped_network_prior(
+    config: FusionConfig | None = None,
+) -> tuple[PriorFn, FusionConfig, float, FusionCalibration | None]:
+    """The shipped network as a prior function, ``config`` (default: FusionConfig()), its λ and its
+    likelihood calibration.
 
     λ is the normal-term weight calibrated for the network (``python -m train.calibrate``, stored in the
-    checkpoint's metadata), the paper's 1e7 when the checkpoint has none. ``config`` must share the
+    checkpoint's metadata), the paper's 1e7 when the checkpoint has none; the calibration is the one
+    ``python -m train.calibrate_fusion`` fitted (None: the paper's model). ``config`` must share the
     network's bins.
     """
     from .network import PriorNetwork
@@ -82,7 +87,7 @@ def shipped_network_prior(config: FusionConfig | None = None) -> tuple[PriorFn, 
     config = FusionConfig() if config is None else config
     net.check_config(config)
     weight = float(net.metadata.get("lambda_normal", NormalRegulariser.paper_weight))
-    return net.predict, config, weight
+    return net.predict, config, weight, net.fusion_calibration
 
 
 def _poses(poses, n: int) -> np.ndarray:
@@ -102,6 +107,7 @@ def reconstruct(
     regulariser: RegulariserSpec | None = None,
     init: Init = "argmax",
     solver: AbstractExtractionSolver = DEFAULT_SOLVER,
+    calibration: FusionCalibration | None = None,
     progress: bool = False,
 ) -> Reconstruction:
     """Keyframe depth and std maps of N posed images (see the module docstring).
@@ -113,12 +119,15 @@ def reconstruct(
     of each keyframe's ``Prior`` (e.g. ``functools.partial(NormalRegulariser.from_prior, weight=10.0)``);
     None is the normal term on each keyframe's prior, with the network's calibrated λ when ``prior`` is
     None and the paper's 1e7 otherwise. ``regulariser`` / ``init`` / ``solver`` go to ``extract_depth``.
+    calibration: the ``FusionCalibration`` of ``init_keyframe`` and ``add_frame``; None is the shipped
+    network's fitted one when ``prior`` is None (as λ) and the paper's model otherwise.
     Needs at least 2 images.
     """
     name = "custom"
     weight = None
     if prior is None:
-        prior, config, weight = shipped_network_prior(config)
+        prior, config, weight, shipped = shipped_network_prior(config)
+        calibration = shipped if calibration is None else calibration
         name = "network"
     config = FusionConfig() if config is None else config
     if regulariser is None:
@@ -163,7 +172,10 @@ def reconstruct(
             bar.update(1)
             image = jnp.asarray(images[i], jnp.float32)
             if state is None:
-                state, index = init_keyframe(image, poses[i], prior(image, intrinsics), config), i
+                state = init_keyframe(
+                    image, poses[i], prior(image, intrinsics), config, calibration=calibration
+                )
+                index = i
                 continue
             if int(state.frames_fused) >= 1:
                 fraction = inlier_fraction(state, image, poses[i], intrinsics, config)
@@ -176,10 +188,11 @@ def reconstruct(
                         config,
                         previous=state,
                         intrinsics=intrinsics,
+                        calibration=calibration,
                     )
                     index = i
                     continue
-            state = add_frame(state, image, poses[i], intrinsics, config)
+            state = add_frame(state, image, poses[i], intrinsics, config, calibration=calibration)
         if int(state.frames_fused) >= 1:
             finish(pool)
         while pending:

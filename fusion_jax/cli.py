@@ -224,7 +224,7 @@ def run_reconstruct(args) -> int:
         from .network import CheckpointError
 
         try:
-            prior, config, weight = shipped_network_prior(None)
+            prior, config, weight, calibration = shipped_network_prior(None)
         except CheckpointError as e:
             raise DataError(str(e)) from None
         config = dataclasses.replace(config, width=width, height=height)
@@ -232,6 +232,7 @@ def run_reconstruct(args) -> int:
         regulariser, init = "normals", "argmax"
         make_regulariser = functools.partial(NormalRegulariser.from_prior, weight=weight)
     else:
+        calibration = None  # the fitted likelihoods belong to the network's prior: the paper's model here
         uniform = uniform_prior(config)
 
         def prior(image, intrinsics):
@@ -249,6 +250,7 @@ def run_reconstruct(args) -> int:
         config,
         regulariser=make_regulariser,
         init=init,
+        calibration=calibration,
         progress=not args.no_progress,
     )
     if not result.keyframes:
@@ -281,6 +283,7 @@ def run_reconstruct(args) -> int:
             "prior": args.prior,
             "regulariser": regulariser,
             "regulariser_weight": weight,
+            "likelihood_calibration": "paper" if calibration is None else calibration.to_dict(),
             "init": init,
             "max_std_m": args.max_std,
             "confidence": "1 / (1 + std_m)",

@@ -128,6 +128,19 @@ def test_shipped_network_at_small_size():
     kf = result.keyframes[0]
     assert np.all((kf.depth >= config.min_depth) & (kf.depth <= config.max_depth))
     assert l1_rel(kf.depth, true_depth(poses[0], fitted_k())) < 0.3
+    # The network's fitted likelihood calibration is the default, as its lambda: the paper's model gives
+    # another (sharper) volume.
+    paper = fj.reconstruct(
+        arrays,
+        poses[:3],
+        fitted_k(),
+        None,
+        config,
+        regulariser=normals,
+        calibration=fj.FusionCalibration.paper(),
+    )
+    assert not np.allclose(paper.keyframes[0].std, kf.std, atol=1e-3)
+    assert float(np.median(paper.keyframes[0].std)) < float(np.median(kf.std))
 
 
 # --- the command ------------------------------------------------------------------------------------
@@ -166,6 +179,11 @@ def test_cli_each_pose_format(scene, tmp_path, capsys, fmt):
     assert summary["matched_by"] == {"tum": "timestamps", "colmap": "name"}.get(fmt, "order")
     assert set(summary["timings_s"]) == {"load", "reconstruct", "write", "total"}
     assert summary["settings"]["crop_box"] == [10, 0, 80, 60]
+    cal = summary["settings"]["likelihood_calibration"]  # the fitted one belongs to the network's prior
+    if summary["settings"]["prior"] == "uniform":
+        assert cal == "paper"
+    else:
+        assert {"prior_temperature", "parallax_scale"} <= set(cal)
     k = fitted_k()
     assert summary["settings"]["intrinsics"] == pytest.approx([float(v) for v in (k.fx, k.fy, k.cx, k.cy)])
     for kf in summary["keyframes"]:
