@@ -34,6 +34,11 @@ BENCH_ROWS = (
     ("opencv_plane_sweep_ms", "OpenCV plane sweep, cv2.remap per plane + cv2.boxFilter", "ms"),
     ("opencv_homography_sweep_ms", "OpenCV plane sweep, cv2.warpPerspective per plane + cv2.boxFilter", "ms"),
     ("photometric_vs_homography_sweep", "photometric update / warpPerspective sweep (target <= 0.25)", "x"),
+    (
+        "photometric_update_calibrated_ms",
+        "photometric update with the fitted calibration (what `make eval` runs; + parallax per bin)",
+        "ms",
+    ),
     ("extraction_ms", "extraction, StencilNewton to convergence, lambda 1e7", "ms"),
     ("extraction_steps", "its steps", ""),
     ("extraction_calibrated_ms", "extraction at the calibrated settings (what `make eval` runs)", "ms"),
