@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from _suite import user_env
+from _suite import sigint_for_children, user_env
 
 from eval.cli import main
 from eval.metrics import average_metrics, depth_metrics, error_sums, pooled_metrics
@@ -141,13 +141,24 @@ def test_eval_cli_ctrl_c_leaves_results_unchanged(tiny_sequence, tmp_path):
     (out / "tiny" / "metrics.json").write_text("old\n")
     # The uniform prior: the interruption does not depend on it, and the network's compilation (during
     # which the interrupt waits) is the end-to-end test's.
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "eval", "--path", str(tiny_sequence), "--out", str(out), "--prior", "uniform"],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    with sigint_for_children():
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "eval",
+                "--path",
+                str(tiny_sequence),
+                "--out",
+                str(out),
+                "--prior",
+                "uniform",
+            ],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
     # Wait until the run is under way (the progress bar is on stderr), then interrupt it.
     seen = ""
     deadline = time.time() + 300

@@ -19,6 +19,7 @@ import numpy as np
 import plyfile
 import pytest
 from _scenes import Plane, look_pose
+from _suite import sigint_for_children
 from test_data_posed import tum_line, write_colmap, write_k, write_matrices
 
 import fusion_jax as fj
@@ -295,7 +296,8 @@ def test_console_entry_interrupted_leaves_output_unchanged(scene, tmp_path):
     (out / "old.txt").write_text("previous run")
     args = [sys.executable, "-m", "fusion_jax.cli", "reconstruct", *FORMATS["dvmvs"](root), "--out", str(out)]
     args += ["--prior", "uniform", "--resolution", "64x48"]
-    proc = subprocess.Popen(args, cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.PIPE)
+    with sigint_for_children():
+        proc = subprocess.Popen(args, cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.PIPE)
     seen = b""
     deadline = time.monotonic() + 120
     while b"frames" not in seen and time.monotonic() < deadline:  # the progress bar has started

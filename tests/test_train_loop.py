@@ -11,6 +11,7 @@ import jax
 import numpy as np
 import pytest
 from _networks import random_variables
+from _suite import sigint_for_children
 
 from fusion_jax import FusionConfig
 from fusion_jax.network import PriorNetwork, load_checkpoint, save_checkpoint
@@ -237,7 +238,8 @@ def test_cli_ctrl_c_saves_a_checkpoint_and_says_how_to_resume(tmp_path):
         "2", "--ckpt-every", "100000", "--val-every", "100000", "--log-every", "1", "--no-progress",
         "--workdir", str(workdir),
     ]  # fmt: skip
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with sigint_for_children():
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 300
     line = ""
     while '"step": 3' not in line and time.time() < deadline:  # a few steps done (JSON log lines)
