@@ -303,25 +303,29 @@ def fit_calibration(
     return _from_raw(raw, base), history
 
 
+def _training_record(folder, metadata: dict) -> dict | None:
+    """The checkpoint's ``training_data`` record of ``folder`` (None: the network never trained on it)."""
+    here = Path(folder).resolve()
+    for src in metadata.get("training_data", []):
+        if src.get("kind") != "synthetic" and Path(src["source"]).resolve() == here:
+            return src
+    return None
+
+
 def held_out_frames(frames, folder, metadata: dict):
     """The frames of ``folder`` the network never trained on: those after its training split (the
     checkpoint's ``training_data`` records each source's train/val counts), or all of them when the
     network did not train on that folder. Returns (frames, the first frame index)."""
-    here = Path(folder).resolve()
-    for src in metadata.get("training_data", []):
-        if src.get("kind") != "synthetic" and Path(src["source"]).resolve() == here:
-            start = int(src["train_frames"])
-            return frames[start:], start
-    return frames, 0
+    src = _training_record(folder, metadata)
+    if src is None:
+        return frames, 0
+    start = int(src["train_frames"])
+    return frames[start:], start
 
 
 def trained_on(folder, metadata: dict) -> bool:
     """Whether the checkpoint's ``training_data`` records any frame of ``folder``."""
-    here = Path(folder).resolve()
-    return any(
-        src.get("kind") != "synthetic" and Path(src["source"]).resolve() == here
-        for src in metadata.get("training_data", [])
-    )
+    return _training_record(folder, metadata) is not None
 
 
 def load_sources(args, config, network: PriorNetwork, unseen: list[tuple[str, PriorNetwork]] = ()):
