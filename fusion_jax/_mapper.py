@@ -34,7 +34,13 @@ from ._extraction import argmax_depth
 from ._fusion import fuse, fuse_log_likelihood
 from ._image import normalise_image
 from ._occupancy import warp_distribution
-from ._photometric import epipolar_steps, normalised_cost_volume, patch_ssd, photometric_logits
+from ._photometric import (
+    epipolar_steps,
+    fuse_photometric,
+    normalised_cost_volume,
+    patch_ssd,
+    photometric_logits,
+)
 from ._prior import Prior
 
 
@@ -177,11 +183,42 @@ def _fused(state, likelihood, config):
 
 
 @jit
-def _add_frame(state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration):
+def _add_frame_calibrated(
+    state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
+):
     log_l = _log_likelihood(
         state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
     )
     return _fused(state, log_l, config)
+
+
+@jit
+def _frame_cost_volume(state, keyframe_normalised, reference_normalised, pose, intrinsics, config):
+    reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
+    return normalised_cost_volume(
+        keyframe_normalised, reference_normalised, intrinsics, reference_from_keyframe, config
+    )
+
+
+@jit
+def _fuse_ssd(state, ssd, valid, config):
+    probabilities = fuse_photometric(state.probabilities, ssd, valid, config)
+    return eqx.tree_at(
+        lambda s: (s.probabilities, s.frames_fused), state, (probabilities, state.frames_fused + 1)
+    )
+
+
+def _add_frame(state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration):
+    if calibration is not None:
+        return _add_frame_calibrated(
+            state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
+        )
+    # Two compilations, not one: compiled together XLA:CPU runs the cost volume's gathers and the
+    # fusion about 1.3x slower than one after the other (measured at 256x192x64).
+    ssd, valid = _frame_cost_volume(
+        state, keyframe_normalised, reference_normalised, pose, intrinsics, config
+    )
+    return _fuse_ssd(state, ssd, valid, config)
 
 
 _frame_log_likelihood = jit(_log_likelihood)
@@ -221,7 +258,8 @@ def add_frame(
     weight w (n + 1)^-beta for the keyframe's n-th frame, parallax weight rho per ray) replaces
     softmax(-SSD / T); None (the default) is the paper's likelihood with ``config.photometric_temperature``.
 
-    The same as ``fuse_frame(state, frame_log_likelihood(state, ...), config)``, in one compilation."""
+    The same as ``fuse_frame(state, frame_log_likelihood(state, ...), config)`` (to float rounding without
+    a calibration: ``fuse_photometric``), in fewer passes."""
     return _add_frame(*_checked_frame(state, image, world_from_camera, intrinsics, config, calibration))
 
 

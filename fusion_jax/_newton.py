@@ -36,6 +36,12 @@ from ._stencil import Stencil, solve_stencil
 # A step shorter than this (in y's units) leaves that pixel's curvature estimate unchanged: the secant
 # of a float32 gradient over a shorter step is mostly rounding.
 SECANT_MIN_STEP = 1e-4
+# The momentum weight beta gains this much after each full step (StencilNewtonDescent).
+MOMENTUM_GROWTH = 0.1
+# Sufficient decrease of the line search (optimistix's default is 0.1): a heavy-ball step decreases the
+# cost less than its slope predicts where it turns a corner, and 1e-4 (Nocedal & Wright's usual value)
+# keeps those steps.
+ARMIJO_SLOPE = 1e-4
 
 
 class AbstractCoupling(eqx.Module):
@@ -51,22 +57,32 @@ class AbstractCoupling(eqx.Module):
 
 
 class _DescentState(eqx.Module):
-    newton: Float[Array, "H W"]
+    direction: Float[Array, "H W"]  # the step at step size 1: Newton step plus momentum
+    newton: Float[Array, "H W"]  # the Newton step alone
+    previous: Float[Array, "H W"]  # the iterate this direction was computed at
+    beta: Float[Array, ""]  # the momentum weight that went into it
     result: optx.RESULTS
 
 
 class StencilNewtonDescent(optx.AbstractDescent):
-    """delta = -(diag(h) + H_r(y))^-1 grad, by ``cg_steps`` multigrid-preconditioned CG steps."""
+    """delta = -(diag(h) + H_r(y))^-1 grad + beta (y - y_prev), the Newton step by ``cg_steps``
+    multigrid-preconditioned CG steps plus heavy-ball momentum along the last accepted step.
+
+    beta grows by ``MOMENTUM_GROWTH`` after every step the line search took in full, up to
+    ``momentum``, and restarts at 0 after a shortened one; a direction that is not one of descent
+    (grad . delta >= 0) drops its momentum.
+    """
 
     coupling: AbstractCoupling
     cg_steps: int = eqx.field(static=True)
+    momentum: float = eqx.field(static=True, default=0.0)
 
     def init(self, y, f_info_struct):
         del f_info_struct
-        return _DescentState(y, optx.RESULTS.successful)
+        zero = jnp.zeros_like(y)
+        return _DescentState(zero, zero, y, jnp.zeros((), y.dtype), optx.RESULTS.successful)
 
     def query(self, y, f_info, state):
-        del state
         h = f_info.hessian.diagonal
         coupling = self.coupling.hessian(y)
         if coupling is None:  # separable: the exact solve
@@ -74,10 +90,29 @@ class StencilNewtonDescent(optx.AbstractDescent):
         else:
             hessian = Stencil(h + coupling.centre, coupling.right, coupling.down)
             newton = solve_stencil(jax.lax.stop_gradient(hessian), f_info.grad, self.cg_steps)
-        return _DescentState(newton, optx.RESULTS.successful)
+        direction = -newton
+        if self.momentum > 0:
+            last = y - state.previous
+            # The last step was taken in full (step size 1) when it equals the direction proposed (up to the
+            # rounding of y + delta).
+            full = jnp.max(jnp.abs(last - state.direction)) <= 1e-5 * jnp.max(jnp.abs(y))
+            beta = jnp.where(full, jnp.minimum(state.beta + MOMENTUM_GROWTH, self.momentum), 0.0)
+            heavy = direction + beta * last
+            descends = jnp.sum(f_info.grad * heavy) < 0
+            direction = jnp.where(descends, heavy, direction)
+            beta = jnp.where(descends, beta, 0.0)
+        else:
+            beta = state.beta
+        newton, direction = jax.lax.stop_gradient((-newton, direction))
+        return _DescentState(direction, newton, y, beta, optx.RESULTS.successful)
 
     def step(self, step_size, state):
-        return -step_size * state.newton, state.result
+        if self.momentum == 0:
+            return step_size * state.direction, state.result
+        # Backtracking from the heavy-ball step: its first cut (step size 1/2) is the Newton step
+        # alone, then halves of it.
+        step = jnp.where(step_size < 1, 2 * step_size * state.newton, state.direction)
+        return step, state.result
 
 
 class StencilQuasiNewton(optx.AbstractQuasiNewton):
@@ -104,13 +139,14 @@ class StencilQuasiNewton(optx.AbstractQuasiNewton):
         curvature_bounds: tuple[float, float],
         cg_steps: int = 10,
         norm: Callable[[PyTree], Scalar] = optx.rms_norm,
+        momentum: float = 0.0,
     ):
         self.rtol = rtol
         self.atol = atol
         self.norm = norm
         self.use_inverse = False  # the descent solves with the model itself
-        self.descent = StencilNewtonDescent(coupling, cg_steps)
-        self.search = optx.BacktrackingArmijo()
+        self.descent = StencilNewtonDescent(coupling, cg_steps, momentum)
+        self.search = optx.BacktrackingArmijo(slope=ARMIJO_SLOPE)
         self.verbose = lambda **kwargs: None
         self.curvature_bounds = curvature_bounds
 

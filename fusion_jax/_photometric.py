@@ -157,3 +157,29 @@ def photometric_log_likelihood(
 ) -> Float[Array, "*shape K"]:
     """log p_RF = log softmax_k(-SSD_k / T), with the neutral factor for invalid bins and rays."""
     return jax.nn.log_softmax(photometric_logits(ssd, valid, config, temperature), axis=-1)
+
+
+def fuse_photometric(
+    probabilities: Float[ArrayLike, "*shape K"],
+    ssd: Float[ArrayLike, "*shape K"],
+    valid: Bool[ArrayLike, "*shape K"],
+    config: FusionConfig,
+) -> Float[Array, "*shape K"]:
+    """p(k) proportional to max(p(k), floor) l(k), l = exp(``photometric_logits``): the paper's update,
+    ``fuse_log_likelihood(p, photometric_logits(ssd, valid))`` to float rounding, in one pass.
+
+    With e_k = exp(-SSD_k / T - m) (m the ray's largest valid logit) the neutral factor of an invalid
+    bin, exp(log-mean), is the mean of e over the valid bins, so one exponential per bin gives both, and
+    the product needs no log of p: about 1.5x faster than the log-domain pair on XLA:CPU. A NaN SSD (a
+    NaN pose under a transformation) counts as an invalid bin; a ray with no valid bin keeps p.
+    """
+    logits = -jnp.asarray(ssd) / config.photometric_temperature
+    valid = jnp.asarray(valid) & ~jnp.isnan(logits)
+    count = jnp.sum(valid.astype(logits.dtype), axis=-1, keepdims=True)
+    m = jnp.max(jnp.where(valid, logits, _NEG), axis=-1, keepdims=True)
+    # e <= 1 at every bin and 1 at the best valid one: the ray's sum is at least max(p, floor) > 0.
+    e = jnp.exp(jnp.where(valid, logits - m, _NEG))
+    neutral = jnp.sum(e, axis=-1, keepdims=True) / jnp.maximum(count, 1.0)
+    likelihood = jnp.where(count > 0, jnp.where(valid, e, neutral), 1.0)
+    q = jnp.maximum(probabilities, config.probability_floor) * likelihood
+    return q / jnp.sum(q, axis=-1, keepdims=True)

@@ -44,9 +44,10 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from ._checks import check_count, check_weight
 from ._config import FusionConfig
 from ._hierarchical import from_pyramid, level_weights, pyramid_shapes
-from ._kde import kde_log_pdf_from_log
+from ._kde import kde_log_pdf_from_log, kde_neg_log_pdf_curvature
 from ._newton import AbstractCoupling, StencilQuasiNewton
 from ._regularisers import AbstractRegulariser
+from ._separable import separable_newton
 from ._stencil import Multigrid, MultigridCG, Stencil
 
 # Floor of the KDE curvature in the Newton model, as a fraction of 1 / sigma^2 (its maximum).
@@ -82,8 +83,11 @@ class ExtractionCost(eqx.Module):
     config: FusionConfig = eqx.field(static=True)
 
     def __call__(self, depth: Float[ArrayLike, "H W"]) -> Float[Array, ""]:
-        cost = -jnp.sum(kde_log_pdf_from_log(self.log_probabilities, depth, self.config))
-        return cost + self.regulariser.cost(depth, self.rays)
+        return jnp.sum(self.pixel_costs(depth)) + self.regulariser.cost(depth, self.rays)
+
+    def pixel_costs(self, depth: Float[ArrayLike, "H W"]) -> Float[Array, "H W"]:
+        """-log f_i(d_i) per pixel: the separable part c_f of the cost."""
+        return -kde_log_pdf_from_log(self.log_probabilities, depth, self.config)
 
     def jacobi(self, depth: Float[ArrayLike, "H W"]) -> Float[Array, "H W"]:
         """D = 1 / sigma^2 + diag(lambda H_reg(d)): a positive per-pixel curvature scale of c at ``depth``
@@ -175,29 +179,43 @@ class StencilNewton(AbstractExtractionSolver):
     multigrid-preconditioned CG. The KDE term's curvature estimate is clipped to
     [curvature_floor, 1] / sigma^2: the floor keeps the model positive definite where c_f is concave
     (between separated modes).
+
+    ``momentum``: the largest heavy-ball weight beta added to each Newton step along the last accepted
+    one (``StencilNewtonDescent``; 0: plain Newton). Where a region of pixels slides across a concave
+    stretch of its KDE terms, held back by the regulariser, Newton's steps are each too short in the
+    same direction; momentum lengthens them. On the bench volume at lambda = 10 (the calibrated
+    setting) it reaches a 15 % lower cost in fewer steps, and on fr1/rpy keyframes it converges in
+    90-140 steps where plain Newton needs 130-210 (``python -m eval.solver_trace``). Without a
+    regulariser the pixels are independent and each takes its own line search (``_separable.py``).
     """
 
     rtol: float = eqx.field(static=True, default=1e-4)
     atol: float = eqx.field(static=True, default=1e-4)
     max_steps: int = eqx.field(static=True, default=100)
-    cg_steps: int = eqx.field(static=True, default=10)
+    cg_steps: int = eqx.field(static=True, default=5)
     curvature_floor: float = eqx.field(static=True, default=KDE_CURVATURE_FLOOR)
+    momentum: float = eqx.field(static=True, default=0.9)
 
     def __check_init__(self):
         _check_tolerances(self)
         check_count(self.max_steps, "max_steps")
         check_count(self.cg_steps, "cg_steps")
         check_weight(self.curvature_floor, "curvature_floor", positive=True)
+        check_weight(self.momentum, "momentum")
 
     def minimiser(self, cost: ExtractionCost) -> StencilQuasiNewton:
         """The optimistix solver for ``cost``: its regulariser as the coupled part."""
         sigma2 = cost.config.kde_sigma**2
         bounds = (self.curvature_floor / sigma2, 1.0 / sigma2)
-        return StencilQuasiNewton(self.rtol, self.atol, cost.coupling(), bounds, self.cg_steps)
+        return StencilQuasiNewton(
+            self.rtol, self.atol, cost.coupling(), bounds, self.cg_steps, momentum=self.momentum
+        )
 
     def solve(self, cost, depth0):
         d0 = jax.lax.stop_gradient(depth0)
         solver = self.minimiser(cost)
+        if solver.descent.coupling.hessian(d0) is None:  # no regulariser: the pixels are independent
+            return self._solve_separable(cost, d0, solver.curvature_bounds)
         sol = optx.minimise(
             _evaluate,
             solver,
@@ -219,6 +237,29 @@ class StencilNewton(AbstractExtractionSolver):
         return Extraction(
             depth, final, sol.stats["num_steps"].astype(jnp.int32), sol.result == optx.RESULTS.successful
         )
+
+    def _solve_separable(self, cost, d0, bounds):
+        """c = sum_i phi_i: a line search per pixel (``separable_newton``), and the implicit function
+        theorem per pixel for the derivatives, d* = d - phi_i'(d; theta) / phi_i''(d) at d = d*."""
+        fixed_cost = jax.lax.stop_gradient(cost)
+
+        def terms(y):
+            phi, vjp = jax.vjp(fixed_cost.pixel_costs, y)
+            return phi, vjp(jnp.ones_like(phi))[0]
+
+        sol = separable_newton(terms, d0, bounds, self.rtol, self.atol, self.max_steps)
+        depth = cost.clip(sol.value)
+        fixed = jax.lax.stop_gradient(depth)
+        inside = (fixed > cost.config.min_depth) & (fixed < cost.config.max_depth)
+        curvature = jnp.maximum(
+            kde_neg_log_pdf_curvature(fixed_cost.log_probabilities, fixed, cost.config), bounds[0]
+        )
+        _, pull = jax.jvp(cost.pixel_costs, (fixed,), (jnp.ones_like(fixed),))  # phi_i'(d*; theta)
+        newton = jnp.where(inside, -pull / curvature, 0.0)
+        depth = depth + (newton - jax.lax.stop_gradient(newton))  # value d*, derivative the IFT's
+        known = jax.lax.cond(jnp.any(fixed != sol.value), lambda: fixed_cost(fixed), lambda: sol.cost)
+        final = _with_known_value(_evaluate, jax.lax.stop_gradient(known), fixed, cost)
+        return Extraction(depth, final, sol.steps, sol.converged)
 
 
 class HierarchicalLBFGS(AbstractExtractionSolver):

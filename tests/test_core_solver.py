@@ -155,8 +155,9 @@ class _Laplacian(fj.AbstractCoupling):
         return self.stencil
 
 
+@pytest.mark.parametrize("momentum", [0.0, 0.9])
 @pytest.mark.parametrize("shape", [(12, 16), (17, 23)])
-def test_stencil_newton_finds_the_minimum_of_a_separable_plus_quadratic_cost(shape):
+def test_stencil_newton_finds_the_minimum_of_a_separable_plus_quadratic_cost(shape, momentum):
     # c(y) = sum_i (y_i - t_i)^4 / 4 + (y_i - t_i)^2 / 2 + y^T A y / 2: strictly convex, nonquadratic part.
     rng = np.random.default_rng(9)
     target = jnp.asarray(rng.normal(size=shape), jnp.float32)
@@ -166,7 +167,9 @@ def test_stencil_newton_finds_the_minimum_of_a_separable_plus_quadratic_cost(sha
         r = y - target
         return jnp.sum(0.25 * r**4 + 0.5 * r**2) + 0.5 * jnp.sum(y * a.mv(y))
 
-    solver = fj.StencilQuasiNewton(1e-6, 1e-6, _Laplacian(a), curvature_bounds=(1.0, 100.0))
+    solver = fj.StencilQuasiNewton(
+        1e-6, 1e-6, _Laplacian(a), curvature_bounds=(1.0, 100.0), momentum=momentum
+    )
     sol = optx.minimise(cost, solver, jnp.zeros(shape), max_steps=50, throw=False)
     grad = jax.grad(cost)(sol.value, None)
     assert float(jnp.abs(grad).max()) < 1e-3 * float(jnp.abs(jax.grad(cost)(jnp.zeros(shape), None)).max())
@@ -193,3 +196,63 @@ def test_extraction_cost_gradient_matches_finite_differences():
         fd = (plus - minus) / 6e-2
         assert abs(fd) > 5e-3
         np.testing.assert_allclose(float(grad[i]), fd, rtol=0.05, atol=1.5e-3)
+
+
+def _multimodal_volume(shape, num_bins, seed):
+    """Rays with two or three separated modes each (their KDE terms have concave stretches)."""
+    rng = np.random.default_rng(seed)
+    logits = rng.normal(scale=0.5, size=shape + (num_bins,))
+    for _ in range(3):
+        centre = rng.integers(0, num_bins, shape)
+        bins = np.arange(num_bins)
+        logits += rng.uniform(2, 6, shape)[..., None] * np.exp(-0.5 * ((bins - centre[..., None]) / 1.5) ** 2)
+    return jax.nn.softmax(jnp.asarray(logits, jnp.float32), axis=-1)
+
+
+def test_separable_extraction_ends_each_pixel_at_a_local_minimum_below_its_start():
+    # No regulariser: every pixel is its own 1D problem with its own line search (_separable.py).
+    cfg = small_config(24, 18, num_bins=48)
+    k = intrinsics_for(24, 18)
+    probabilities = _multimodal_volume((18, 24), 48, seed=3)
+    solver = fj.StencilNewton(rtol=1e-6, atol=1e-6, max_steps=200)
+    e = fj.extract_depth(probabilities, k, cfg, regulariser=fj.NoRegulariser(), solver=solver)
+    assert bool(e.converged)
+    start = fj.argmax_depth(probabilities, cfg)
+    log_p = fj.kde_log_pdf(probabilities, e.depth, cfg)
+    # Per pixel, not just in sum: no pixel pays for another (there is no coupling to trade against).
+    assert bool(jnp.all(log_p >= fj.kde_log_pdf(probabilities, start, cfg) - 1e-5))
+    inside = (e.depth > cfg.min_depth) & (e.depth < cfg.max_depth)
+    slope = jax.vmap(jax.vmap(jax.grad(lambda p, d: fj.kde_log_pdf(p, d, cfg), argnums=1)))(
+        probabilities, e.depth
+    )
+    assert float(jnp.abs(jnp.where(inside, slope, 0.0)).max()) < 1e-2
+    curvature = fj.kde_neg_log_pdf_curvature(jnp.log(probabilities), e.depth, cfg)
+    assert bool(jnp.all(jnp.where(inside, curvature, 1.0) > 0))
+    assert float(e.cost) == pytest.approx(-float(jnp.sum(log_p)), rel=1e-6)
+    # One line search for the whole image shortens every step for the worst pixel: the coupled path,
+    # with a zero-weight normal term, takes 26 steps on this volume; the per-pixel searches take 10.
+    assert int(e.steps) <= 15
+
+
+def test_momentum_reaches_the_same_minimum_of_a_convex_extraction():
+    # Unimodal rays near the camera (bins closer than the KDE bandwidth): one minimum, whatever the path.
+    cfg = small_config(16, 12, num_bins=32)
+    k = intrinsics_for(16, 12)
+    rng = np.random.default_rng(4)
+    mean = 0.6 + 0.1 * rng.uniform(-1, 1, (12, 16))
+    probabilities = jax.nn.softmax(-((fj.bin_depths(cfg) - mean[..., None]) ** 2) / (2 * 0.05**2), -1)
+    normals = jnp.tile(jnp.array([0.0, 0.0, -1.0]), (12, 16, 1))
+    regulariser = fj.NormalRegulariser(normals, jnp.zeros((12, 16)), weight=1e3)
+    depths = [
+        fj.extract_depth(
+            probabilities,
+            k,
+            cfg,
+            regulariser=regulariser,
+            solver=fj.StencilNewton(rtol=1e-7, atol=1e-7, max_steps=300, momentum=m),
+        )
+        for m in (0.0, 0.9)
+    ]
+    assert all(bool(e.converged) for e in depths)
+    np.testing.assert_allclose(depths[0].depth, depths[1].depth, atol=2e-4)
+    assert float(depths[1].cost) == pytest.approx(float(depths[0].cost), rel=1e-5, abs=1e-3)

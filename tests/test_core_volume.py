@@ -188,7 +188,9 @@ def test_add_frame_is_frame_log_likelihood_then_fuse_frame(calibrated):
         want = fj.add_frame(state, ref, pose, k, cfg, calibration=cal)
         log_l = fj.frame_log_likelihood(state, ref, pose, k, cfg, calibration=cal)
         got = fj.fuse_frame(state, log_l, cfg)
-        np.testing.assert_allclose(got.probabilities, want.probabilities, rtol=1e-6, atol=1e-9)
+        # Without a calibration add_frame takes the one-pass product (fuse_photometric): float rounding.
+        rtol = 1e-6 if calibrated else 1e-5
+        np.testing.assert_allclose(got.probabilities, want.probabilities, rtol=rtol, atol=1e-9)
         assert int(got.frames_fused) == int(want.frames_fused) == int(state.frames_fused) + 1
         assert_valid_volume(got.probabilities)
         state = got
@@ -227,3 +229,25 @@ def test_scale_depth_distribution_invariants(shape):
     assert back[5] > 0.5 and abs(back.sum() - 1) < 1e-5
     g = jax.grad(lambda f: fj.scale_depth_distribution(one, f, cfg)[6])(1.05)
     assert np.isfinite(g) and g > 0
+
+
+@pytest.mark.parametrize("shape", [(5, 16), (3, 4, 64)])
+def test_fuse_photometric_is_the_log_domain_update_in_one_pass(shape):
+    # add_frame's paper path: p max(p, floor) exp(logits), renormalised, with the neutral factor for
+    # invalid bins computed from the same exponentials. Cases: invalid bins, a ray with none valid, a
+    # NaN SSD (counts as invalid), SSDs far apart (exp underflow), p at and below the floor.
+    cfg = fj.FusionConfig()
+    rng = np.random.default_rng(7)
+    ssd = rng.uniform(0, 40, shape).astype(np.float32)
+    ssd.reshape(-1, shape[-1])[0, :3] = [0.0, 900.0, 2000.0]
+    valid = rng.uniform(size=shape) > 0.3
+    valid.reshape(-1, shape[-1])[1] = False
+    ssd.reshape(-1, shape[-1])[2, 5] = np.nan
+    p = np.array(jax.nn.softmax(jnp.asarray(rng.normal(scale=3, size=shape), jnp.float32), -1))
+    p.reshape(-1, shape[-1])[3, :4] = [0.0, 1e-13, 1e-12, 1e-11]
+    got = fj.fuse_photometric(p, ssd, valid, cfg)
+    as_invalid = valid & ~np.isnan(ssd)
+    want = fj.fuse_log_likelihood(p, fj.photometric_logits(np.nan_to_num(ssd), as_invalid, cfg), cfg)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-9)
+    assert_valid_volume(got)
+    np.testing.assert_allclose(got.reshape(-1, shape[-1])[1], want.reshape(-1, shape[-1])[1], rtol=1e-6)
