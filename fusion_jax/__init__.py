@@ -50,11 +50,11 @@ from ._occupancy import occupancy_to_distribution as occupancy_to_distribution
 from ._occupancy import warp_distribution as warp_distribution
 from ._occupancy import warp_occupancy as warp_occupancy
 from ._photometric import epipolar_steps as epipolar_steps
+from ._photometric import fuse_photometric as fuse_photometric
 from ._photometric import normalised_cost_volume as normalised_cost_volume
 from ._photometric import patch_ssd as patch_ssd
 from ._photometric import photometric_cost_volume as photometric_cost_volume
 from ._photometric import photometric_log_likelihood as photometric_log_likelihood
-from ._photometric import fuse_photometric as fuse_photometric
 from ._photometric import photometric_logits as photometric_logits
 from ._photometric import warp_coordinates as warp_coordinates
 from ._prior import Prior as Prior

@@ -28,8 +28,8 @@ and a low SSD says nothing about depth (a nearly pure rotation, as in TUM fr1/rp
 Every parameter is a float leaf of the pytree, so sweeping or differentiating them (``train/
 calibrate_fusion.py`` fits them with optax through these functions) never recompiles. ``paper()`` gives
 tau = 1, alpha = 0, T = 2 (``FusionConfig.photometric_temperature``), eps = 0, w = 1, beta = 0, gamma = 1,
-s0 = 0: the paper's model. The mapper's default (``calibration=None``) runs the original code path,
-bit-identical to it.
+s0 = 0: the paper's model. The mapper's default (``calibration=None``) runs the paper's update in one pass
+(``fuse_photometric``), equal to it up to float rounding.
 """
 
 from __future__ import annotations
@@ -124,9 +124,11 @@ class FusionCalibration(eqx.Module):
 def _mix_uniform(log_p: Float[Array, "*shape K"], weight: Float[ArrayLike, ""]) -> Float[Array, "*shape K"]:
     """log((1 - a) p + a / K), and exactly log p when a = 0 (both branches finite: no NaN gradients)."""
     k = log_p.shape[-1]
-    safe = jnp.maximum(weight, 1e-30)
-    mixed = jnp.logaddexp(jnp.log1p(-weight) + log_p, jnp.log(safe) - jnp.log(k))
-    return jnp.where(weight > 0, mixed, log_p)
+    on = weight > 0
+    # In the linear domain (one exp and one log per bin; logaddexp costs an exp and a log1p more): the
+    # sum is at least a / K > 0 when a > 0, and the unused branch is log 1 (finite gradients at a = 0).
+    mixed = jnp.log(jnp.where(on, (1.0 - weight) * jnp.exp(log_p) + weight / k, 1.0))
+    return jnp.where(on, mixed, log_p)
 
 
 def calibrated_prior_log(

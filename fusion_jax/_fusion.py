@@ -1,7 +1,7 @@
 """Fusion of probability volumes: p(k | u) proportional to p_KF(k | u) p_RF(k | u), renormalised per ray.
 
-Computed in log space, with each factor floored at ``config.probability_floor`` before the log, so a
-volume never holds NaN, a negative value or an all-zero ray (the softmax keeps the largest bin >= 1/K).
+Each factor is floored at ``config.probability_floor``, so a volume never holds NaN, a negative value or
+an all-zero ray. A log-likelihood enters as exp(log l - max log l): its largest factor is 1.
 """
 
 from __future__ import annotations
@@ -29,7 +29,12 @@ def fuse_log_likelihood(
     cannot run) counts as no information (0) and infinities are clipped, so the volume stays a
     distribution."""
     log_likelihood = jnp.where(jnp.isnan(log_likelihood), 0.0, jnp.clip(log_likelihood, -1e30, 1e30))
-    return jax.nn.softmax(safe_log(probabilities, config) + log_likelihood, axis=-1)
+    # max(p, floor) exp(log l - max log l), renormalised: softmax(log max(p, floor) + log l) without the
+    # log of p (one transcendental per bin, not two). Never all zero: at the ray's most likely bin the
+    # factor is 1 and p is at least the floor.
+    factor = jnp.exp(log_likelihood - jax.lax.stop_gradient(jnp.max(log_likelihood, axis=-1, keepdims=True)))
+    q = jnp.maximum(probabilities, config.probability_floor) * factor
+    return q / jnp.sum(q, axis=-1, keepdims=True)
 
 
 def fuse(
@@ -37,5 +42,12 @@ def fuse(
     probabilities_b: Float[ArrayLike, "*shape K"],
     config: FusionConfig,
 ) -> Float[Array, "*shape K"]:
-    """p proportional to p_a p_b per ray (commutative; a uniform operand changes nothing)."""
-    return fuse_log_likelihood(probabilities_a, safe_log(probabilities_b, config), config)
+    """p proportional to p_a p_b per ray (commutative; a uniform operand changes nothing).
+
+    The product of the floored factors, renormalised: no log or exp at all, and exactly commutative in
+    floating point. Never all zero: the largest bin of p_a (at least 1/K) times the floor of p_b."""
+    floor = config.probability_floor
+    a = jnp.where(jnp.isnan(probabilities_a), 1.0, jnp.maximum(probabilities_a, floor))
+    b = jnp.where(jnp.isnan(probabilities_b), 1.0, jnp.maximum(probabilities_b, floor))
+    q = a * b
+    return q / jnp.sum(q, axis=-1, keepdims=True)

@@ -159,16 +159,20 @@ def init_keyframe(
     return _init_keyframe(image, _normalise(image), pose, prior, config, previous, intrinsics, calibration)
 
 
-def _log_likelihood(state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration):
+@jit
+def _frame_cost_volume(state, keyframe_normalised, reference_normalised, pose, intrinsics, config):
     reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
-    ssd, valid = normalised_cost_volume(
+    return normalised_cost_volume(
         keyframe_normalised, reference_normalised, intrinsics, reference_from_keyframe, config
     )
+
+
+def _likelihood_of_ssd(state, ssd, valid, pose, intrinsics, config, calibration):
     if calibration is None:
         # Renormalisation per ray makes the likelihood's own normalisation redundant: fuse the logits.
         return FrameLikelihood(photometric_logits(ssd, valid, config))
     log_l = calibrated_photometric_log_likelihood(ssd, valid, state.frames_fused, calibration, config)
-    steps = epipolar_steps(intrinsics, reference_from_keyframe, config)
+    steps = epipolar_steps(intrinsics, relative_pose(state.world_from_keyframe, pose), config)
     return FrameLikelihood(log_l, steps, calibration.parallax_scale)
 
 
@@ -183,45 +187,41 @@ def _fused(state, likelihood, config):
 
 
 @jit
-def _add_frame_calibrated(
-    state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
-):
-    log_l = _log_likelihood(
-        state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
-    )
-    return _fused(state, log_l, config)
-
-
-@jit
-def _frame_cost_volume(state, keyframe_normalised, reference_normalised, pose, intrinsics, config):
-    reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
-    return normalised_cost_volume(
-        keyframe_normalised, reference_normalised, intrinsics, reference_from_keyframe, config
-    )
-
-
-@jit
-def _fuse_ssd(state, ssd, valid, config):
+def _fuse_ssd(state, ssd, valid, pose, intrinsics, config, calibration):
+    if calibration is not None:
+        return _fused(
+            state, _likelihood_of_ssd(state, ssd, valid, pose, intrinsics, config, calibration), config
+        )
     probabilities = fuse_photometric(state.probabilities, ssd, valid, config)
     return eqx.tree_at(
         lambda s: (s.probabilities, s.frames_fused), state, (probabilities, state.frames_fused + 1)
     )
 
 
+# Each frame is two compilations, not one: the cost volume, then what it becomes. Compiled together,
+# XLA:CPU runs the cost volume's gathers and the fusion 1.2-1.3x slower than one after the other
+# (measured at 256x192x64, with and without a calibration).
+
+
 def _add_frame(state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration):
-    if calibration is not None:
-        return _add_frame_calibrated(
-            state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
-        )
-    # Two compilations, not one: compiled together XLA:CPU runs the cost volume's gathers and the
-    # fusion about 1.3x slower than one after the other (measured at 256x192x64).
     ssd, valid = _frame_cost_volume(
         state, keyframe_normalised, reference_normalised, pose, intrinsics, config
     )
-    return _fuse_ssd(state, ssd, valid, config)
+    return _fuse_ssd(state, ssd, valid, pose, intrinsics, config, calibration)
 
 
-_frame_log_likelihood = jit(_log_likelihood)
+_likelihood_of_ssd_jit = jit(_likelihood_of_ssd)
+
+
+def _frame_log_likelihood(
+    state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
+):
+    ssd, valid = _frame_cost_volume(
+        state, keyframe_normalised, reference_normalised, pose, intrinsics, config
+    )
+    return _likelihood_of_ssd_jit(state, ssd, valid, pose, intrinsics, config, calibration)
+
+
 _fuse_frame = jit(_fused)
 
 
