@@ -59,7 +59,8 @@ def initial_depth(
 @jit
 def _extract_depth(probabilities, intrinsics, config, regulariser, solver, init):
     h, w = config.shape
-    cost = ExtractionCost(safe_log(probabilities, config), regulariser, intrinsics.rays(h, w), config)
+    rays = intrinsics.rays(h, w)
+    cost = ExtractionCost(safe_log(probabilities, config), regulariser.prepare(rays), rays, config)
     # argmax is piecewise constant (zero derivative); the expected depth is smooth: NoSolver and the
     # unrolled PaperGD differentiate through it (see AbstractExtractionSolver.solve).
     return solver.solve(cost, initial_depth(probabilities, config, init))

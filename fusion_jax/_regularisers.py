@@ -117,6 +117,12 @@ class AbstractRegulariser(eqx.Module):
         """This term along ``rays`` as the coupled part of a ``StencilQuasiNewton`` cost."""
         return _Coupling(self, rays)
 
+    def prepare(self, rays: Float[ArrayLike, "H W 3"]) -> AbstractRegulariser:
+        """The same term with what depends only on ``rays`` computed once (a solver evaluates it at every
+        step along the same rays): ``self`` unless a subclass has such a part."""
+        del rays
+        return self
+
 
 class NoRegulariser(AbstractRegulariser):
     """c_reg = 0: the KDE term alone (the paper's "smoothing only" row with a solver)."""
@@ -197,21 +203,24 @@ class NormalRegulariser(AbstractRegulariser):
         right, down = normal_residuals(depth, self.normals, rays)
         return jnp.sum(m[:, :-1] * right**2) + jnp.sum(m[:-1, :] * down**2)
 
-    def unweighted_hessian(self, rays: Float[ArrayLike, "H W 3"]) -> Stencil:
-        """H of c_n (constant) as a 5-point stencil (class docstring)."""
+    def coefficients(self, rays: Float[ArrayLike, "H W 3"]) -> NormalCoefficients:
+        """a_i = <n_i, r_i>, b_ij = <n_i, r_j> and the masks of the right and lower pairs."""
         m = self._mask()
         normals = self.normals
-        a = jnp.sum(normals * rays, axis=-1)
-        b_right = jnp.sum(normals[:, :-1] * rays[:, 1:], axis=-1)
-        b_down = jnp.sum(normals[:-1, :] * rays[1:, :], axis=-1)
-        m_right, m_down = 2 * m[:, :-1], 2 * m[:-1, :]
-        centre = (
-            pad_sides(m_right * a[:, :-1] ** 2, right=1)
-            + pad_sides(m_right * b_right**2, left=1)
-            + pad_sides(m_down * a[:-1, :] ** 2, bottom=1)
-            + pad_sides(m_down * b_down**2, top=1)
+        return NormalCoefficients(
+            jnp.sum(normals * rays, axis=-1),
+            jnp.sum(normals[:, :-1] * rays[:, 1:], axis=-1),
+            jnp.sum(normals[:-1, :] * rays[1:, :], axis=-1),
+            m[:, :-1],
+            m[:-1, :],
         )
-        return Stencil(centre, -m_right * a[:, :-1] * b_right, -m_down * a[:-1, :] * b_down)
+
+    def unweighted_hessian(self, rays: Float[ArrayLike, "H W 3"]) -> Stencil:
+        """H of c_n (constant) as a 5-point stencil (class docstring)."""
+        return self.coefficients(rays).hessian()
+
+    def prepare(self, rays):
+        return PreparedNormalRegulariser(self.weight, self.coefficients(rays))
 
     def cost(self, depth, rays):
         return self.weight * self.unweighted_cost(depth, rays)
@@ -225,6 +234,60 @@ class NormalRegulariser(AbstractRegulariser):
     def coupling(self, rays):
         # H is constant: computed once per solve, not at every Newton step.
         return _QuadraticCoupling(self.weight, self.unweighted_hessian(rays))
+
+
+class NormalCoefficients(eqx.Module):
+    """The normal term along fixed rays, c_n(d) = sum_i m_r (a_i d_i - b_r d_{i+1})^2
+    + m_d (a_i d_i - b_d d_{i+W})^2, with a_i = <n_i, r_i> and b = <n_i, r_j> of the pair (i, j)."""
+
+    a: Float[Array, "H W"]
+    b_right: Float[Array, "H W-1"]
+    b_down: Float[Array, "H-1 W"]
+    mask_right: Float[Array, "H W-1"]
+    mask_down: Float[Array, "H-1 W"]
+
+    def cost(self, depth: Float[ArrayLike, "H W"]) -> Float[Array, ""]:
+        """c_n(d) from the residuals (not d^T H d / 2, whose terms cancel to a small sum in float32)."""
+        a = self.a
+        right = a[:, :-1] * depth[:, :-1] - self.b_right * depth[:, 1:]
+        down = a[:-1, :] * depth[:-1, :] - self.b_down * depth[1:, :]
+        return jnp.sum(self.mask_right * right**2) + jnp.sum(self.mask_down * down**2)
+
+    def hessian(self) -> Stencil:
+        """H: a residual a_i d_i - b_ij d_j with mask m adds 2 m a_i^2 at (i, i), 2 m b_ij^2 at (j, j) and
+        -2 m a_i b_ij at (i, j)."""
+        a = self.a
+        m_right, m_down = 2 * self.mask_right, 2 * self.mask_down
+        centre = (
+            pad_sides(m_right * a[:, :-1] ** 2, right=1)
+            + pad_sides(m_right * self.b_right**2, left=1)
+            + pad_sides(m_down * a[:-1, :] ** 2, bottom=1)
+            + pad_sides(m_down * self.b_down**2, top=1)
+        )
+        return Stencil(centre, -m_right * a[:, :-1] * self.b_right, -m_down * a[:-1, :] * self.b_down)
+
+
+class PreparedNormalRegulariser(AbstractRegulariser):
+    """``NormalRegulariser.prepare(rays)``: lambda c_n with its coefficients along the rays computed once.
+
+    The (H, W, 3) dot products of normals and rays are most of the cost of evaluating c_n; a solver
+    evaluates it at every step along the same rays. Its ``rays`` arguments are ignored."""
+
+    weight: Float[Array, ""]
+    coefficients_: NormalCoefficients
+    is_quadratic: ClassVar[bool] = True
+
+    def cost(self, depth, rays):
+        return self.weight * self.coefficients_.cost(depth)
+
+    def gradient(self, depth, rays):
+        return self.weight * self.coefficients_.hessian().mv(depth)  # c_n = d^T H d / 2
+
+    def hessian(self, depth, rays):
+        return _times(self.weight, self.coefficients_.hessian())
+
+    def coupling(self, rays):
+        return _QuadraticCoupling(self.weight, self.coefficients_.hessian())
 
 
 def tv_cost(depth: Float[ArrayLike, "H W"]) -> Float[Array, ""]:

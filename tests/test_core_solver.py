@@ -8,6 +8,7 @@ import pytest
 from _scenes import intrinsics_for, small_config
 
 import fusion_jax as fj
+from fusion_jax._kde import kde_log_pdf_from_log
 from fusion_jax._stencil import prolong, restrict
 
 SHAPES = [(5, 7), (6, 8), (9, 12), (16, 11)]
@@ -256,3 +257,65 @@ def test_momentum_reaches_the_same_minimum_of_a_convex_extraction():
     assert all(bool(e.converged) for e in depths)
     np.testing.assert_allclose(depths[0].depth, depths[1].depth, atol=2e-4)
     assert float(depths[1].cost) == pytest.approx(float(depths[0].cost), rel=1e-5, abs=1e-3)
+
+
+@pytest.mark.parametrize("probability_floor", [1e-12, 1e-3])
+def test_kde_log_pdf_and_its_slope_match_the_direct_sum_everywhere(probability_floor):
+    # The KDE's fast path (a shift from the bin holding d instead of a max, both sums from one product)
+    # against logsumexp written out, with rays at the fusion floor and depths outside the bin range.
+    cfg = fj.FusionConfig(probability_floor=probability_floor)
+    rng = np.random.default_rng(5)
+    logits = rng.normal(scale=4.0, size=(40, cfg.num_bins))
+    logits[:5] = -1e3  # most bins at the floor
+    logits[:5, rng.integers(0, cfg.num_bins, 5)] = 0.0
+    log_p = jnp.log(jnp.maximum(jax.nn.softmax(jnp.asarray(logits, jnp.float32), -1), probability_floor))
+    depth = jnp.asarray(
+        np.concatenate([[0.02, 0.1, 0.1001, 11.999, 12.0, 13.5, 30.0], rng.uniform(0.1, 12, 33)])
+    )
+
+    def direct(lp, d):
+        z = (d - fj.bin_depths(cfg)) / cfg.kde_sigma
+        return jax.nn.logsumexp(lp - 0.5 * z * z) - jnp.log(cfg.kde_sigma * jnp.sqrt(2 * jnp.pi))
+
+    fast = jax.vmap(lambda lp, d: kde_log_pdf_from_log(lp, d, cfg))
+    want = jax.vmap(direct)(log_p, depth)
+    np.testing.assert_allclose(fast(log_p, depth), want, rtol=1e-5, atol=1e-4)
+    slope = jax.vmap(jax.grad(lambda lp, d: kde_log_pdf_from_log(lp, d, cfg), argnums=1))(log_p, depth)
+    want_slope = jax.vmap(jax.grad(direct, argnums=1))(log_p, depth)
+    # The slope -(d s - t) / (s sigma^2) from two sums: float32 cancellation of ~1e-7 d / sigma^2.
+    np.testing.assert_allclose(slope, want_slope, rtol=1e-4, atol=1e-3)  # measured: 8e-5 at most
+    # And w.r.t. log p (the derivative of the optimum in the volume goes through it).
+    dlp = jax.grad(lambda lp: jnp.sum(jax.vmap(lambda a, d: kde_log_pdf_from_log(a, d, cfg))(lp, depth)))
+    want_dlp = jax.grad(lambda lp: jnp.sum(jax.vmap(direct)(lp, depth)))
+    np.testing.assert_allclose(dlp(log_p), want_dlp(log_p), rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("shape", [(6, 8), (9, 12)])
+def test_prepared_normal_term_is_the_normal_term(shape):
+    # NormalRegulariser.prepare(rays) precomputes the normal-ray products; every quantity is the same.
+    h, w = shape
+    rng = np.random.default_rng(6)
+    normals = rng.normal(size=(h, w, 3))
+    normals = jnp.asarray(normals / np.linalg.norm(normals, axis=-1, keepdims=True), jnp.float32)
+    boundaries = jnp.asarray(rng.uniform(size=(h, w)), jnp.float32)
+    rays = intrinsics_for(w, h).rays(h, w)
+    depth = jnp.asarray(rng.uniform(0.5, 3.0, (h, w)), jnp.float32)
+    regulariser = fj.NormalRegulariser(normals, boundaries, weight=37.0)
+    prepared = regulariser.prepare(rays)
+    np.testing.assert_allclose(prepared.cost(depth, None), regulariser.cost(depth, rays), rtol=1e-5)
+    np.testing.assert_allclose(prepared.gradient(depth, None), regulariser.gradient(depth, rays), rtol=1e-5)
+    np.testing.assert_allclose(
+        jax.grad(prepared.cost)(depth, None), regulariser.gradient(depth, rays), rtol=1e-4, atol=1e-4
+    )
+    a, b = prepared.hessian(depth, None), regulariser.hessian(depth, rays)
+    np.testing.assert_allclose(a.as_matrix(), b.as_matrix(), rtol=1e-6)
+    # Its derivative in the normals and the weight flows through the precomputation.
+    g = jax.grad(
+        lambda n, lam: fj.NormalRegulariser(n, boundaries, weight=lam).prepare(rays).cost(depth, None),
+        argnums=(0, 1),
+    )
+    want = jax.grad(
+        lambda n, lam: fj.NormalRegulariser(n, boundaries, weight=lam).cost(depth, rays), argnums=(0, 1)
+    )
+    for x, y in zip(g(normals, 37.0), want(normals, 37.0), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-4)
