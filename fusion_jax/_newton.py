@@ -109,10 +109,10 @@ class StencilNewtonDescent(optx.AbstractDescent):
     def step(self, step_size, state):
         if self.momentum == 0:
             return step_size * state.direction, state.result
-        # Backtracking from the heavy-ball step: its first cut (step size 1/2) is the Newton step
-        # alone, then halves of it.
-        step = jnp.where(step_size < 1, 2 * step_size * state.newton, state.direction)
-        return step, state.result
+        # Backtracking from a heavy-ball step: its first cut (step size 1/2) is the Newton step alone,
+        # then halves of it; from a plain Newton step (beta = 0), halves of it.
+        cut = jnp.where(state.beta > 0, 2 * step_size, step_size) * state.newton
+        return jnp.where(step_size < 1, cut, state.direction), state.result
 
 
 class StencilQuasiNewton(optx.AbstractQuasiNewton):
