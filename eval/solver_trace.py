@@ -52,7 +52,8 @@ def main(argv=None) -> int:
 
     h, w = config.shape
     regulariser = fj.NormalRegulariser.from_prior(state.prior, weight=lam)
-    cost = fj.ExtractionCost(safe_log(state.probabilities, config), regulariser, k.rays(h, w), config)
+    rays = k.rays(h, w)
+    cost = fj.ExtractionCost(safe_log(state.probabilities, config), regulariser.prepare(rays), rays, config)
     # The extraction's own optimistix solver (fj.StencilNewton().solve runs it to the end in one loop).
     solver = fj.StencilNewton().minimiser(cost)
     fn_args = cost
