@@ -46,8 +46,9 @@ def fuse(
 
     The product of the floored factors, renormalised: no log or exp at all, and exactly commutative in
     floating point. Never all zero: the largest bin of p_a (at least 1/K) times the floor of p_b."""
-    floor = config.probability_floor
-    a = jnp.where(jnp.isnan(probabilities_a), 1.0, jnp.maximum(probabilities_a, floor))
-    b = jnp.where(jnp.isnan(probabilities_b), 1.0, jnp.maximum(probabilities_b, floor))
-    q = a * b
+
+    def floored(p):
+        return jnp.where(jnp.isnan(p), 1.0, jnp.maximum(p, config.probability_floor))
+
+    q = floored(probabilities_a) * floored(probabilities_b)
     return q / jnp.sum(q, axis=-1, keepdims=True)

@@ -176,14 +176,18 @@ def _likelihood_of_ssd(state, ssd, valid, pose, intrinsics, config, calibration)
     return FrameLikelihood(log_l, steps, calibration.parallax_scale)
 
 
+def _one_more_frame(state, probabilities):
+    """``state`` with the volume after fusing one more frame, and that frame counted."""
+    return eqx.tree_at(
+        lambda s: (s.probabilities, s.frames_fused), state, (probabilities, state.frames_fused + 1)
+    )
+
+
 def _fused(state, likelihood, config):
     if not isinstance(likelihood, FrameLikelihood):  # a plain log-likelihood volume
         likelihood = FrameLikelihood(likelihood)
     log_likelihood = likelihood.log_likelihood_for(state.probabilities)
-    probabilities = fuse_log_likelihood(state.probabilities, log_likelihood, config)
-    return eqx.tree_at(
-        lambda s: (s.probabilities, s.frames_fused), state, (probabilities, state.frames_fused + 1)
-    )
+    return _one_more_frame(state, fuse_log_likelihood(state.probabilities, log_likelihood, config))
 
 
 @jit
@@ -192,10 +196,7 @@ def _fuse_ssd(state, ssd, valid, pose, intrinsics, config, calibration):
         return _fused(
             state, _likelihood_of_ssd(state, ssd, valid, pose, intrinsics, config, calibration), config
         )
-    probabilities = fuse_photometric(state.probabilities, ssd, valid, config)
-    return eqx.tree_at(
-        lambda s: (s.probabilities, s.frames_fused), state, (probabilities, state.frames_fused + 1)
-    )
+    return _one_more_frame(state, fuse_photometric(state.probabilities, ssd, valid, config))
 
 
 # Each frame is two compilations, not one: the cost volume, then what it becomes. Compiled together,

@@ -139,16 +139,6 @@ class NoRegulariser(AbstractRegulariser):
         return None
 
 
-def normal_residuals(
-    depth: Float[ArrayLike, "H W"], normals: Float[ArrayLike, "H W 3"], rays: Float[ArrayLike, "H W 3"]
-) -> tuple[Float[Array, "H W-1"], Float[Array, "H-1 W"]]:
-    """<n_i, X_i - X_right> and <n_i, X_i - X_down>: linear in the depths."""
-    points = depth[..., None] * rays
-    right = jnp.sum(normals[:, :-1] * (points[:, :-1] - points[:, 1:]), axis=-1)
-    down = jnp.sum(normals[:-1, :] * (points[:-1, :] - points[1:, :]), axis=-1)
-    return right, down
-
-
 class NormalRegulariser(AbstractRegulariser):
     """lambda c_n(d): the paper's normal term, from a prior's normals and occlusion boundaries.
 
@@ -199,9 +189,7 @@ class NormalRegulariser(AbstractRegulariser):
 
     def unweighted_cost(self, depth, rays) -> Float[Array, ""]:
         """c_n(d): squared normal-plane residuals to the right and lower neighbours, masked at boundaries."""
-        m = self._mask()
-        right, down = normal_residuals(depth, self.normals, rays)
-        return jnp.sum(m[:, :-1] * right**2) + jnp.sum(m[:-1, :] * down**2)
+        return self.coefficients(rays).cost(depth)
 
     def coefficients(self, rays: Float[ArrayLike, "H W 3"]) -> NormalCoefficients:
         """a_i = <n_i, r_i>, b_ij = <n_i, r_j> and the masks of the right and lower pairs."""
@@ -222,18 +210,18 @@ class NormalRegulariser(AbstractRegulariser):
     def prepare(self, rays):
         return PreparedNormalRegulariser(self.weight, self.coefficients(rays))
 
+    # Each along ``rays`` is the prepared term's (one implementation of c_n and its derivatives).
     def cost(self, depth, rays):
-        return self.weight * self.unweighted_cost(depth, rays)
+        return self.prepare(rays).cost(depth, rays)
 
     def gradient(self, depth, rays):
-        return self.weight * self.unweighted_hessian(rays).mv(depth)  # c_n = d^T H d / 2
+        return self.prepare(rays).gradient(depth, rays)
 
     def hessian(self, depth, rays):
-        return _times(self.weight, self.unweighted_hessian(rays))
+        return self.prepare(rays).hessian(depth, rays)
 
     def coupling(self, rays):
-        # H is constant: computed once per solve, not at every Newton step.
-        return _QuadraticCoupling(self.weight, self.unweighted_hessian(rays))
+        return self.prepare(rays).coupling(rays)
 
 
 class NormalCoefficients(eqx.Module):
@@ -287,6 +275,7 @@ class PreparedNormalRegulariser(AbstractRegulariser):
         return _times(self.weight, self.coefficients_.hessian())
 
     def coupling(self, rays):
+        # H is constant: computed once per solve, not at every Newton step.
         return _QuadraticCoupling(self.weight, self.coefficients_.hessian())
 
 

@@ -290,9 +290,20 @@ def test_kde_log_pdf_and_its_slope_match_the_direct_sum_everywhere(probability_f
     np.testing.assert_allclose(dlp(log_p), want_dlp(log_p), rtol=1e-4, atol=1e-6)
 
 
+def _paper_normal_cost(depth, normals, boundaries, rays, weight, threshold=0.4):
+    """lambda sum_i m_i <n_i, X_i - X_j>^2 over right and lower pairs, X = d K^-1 u (the paper's eq. 7
+    on 3D points): an implementation independent of the regulariser's coefficients."""
+    m = (boundaries <= threshold).astype(jnp.float32)
+    points = depth[..., None] * rays
+    right = jnp.sum(normals[:, :-1] * (points[:, :-1] - points[:, 1:]), axis=-1)
+    down = jnp.sum(normals[:-1, :] * (points[:-1, :] - points[1:, :]), axis=-1)
+    return weight * (jnp.sum(m[:, :-1] * right**2) + jnp.sum(m[:-1, :] * down**2))
+
+
 @pytest.mark.parametrize("shape", [(6, 8), (9, 12)])
 def test_prepared_normal_term_is_the_normal_term(shape):
-    # NormalRegulariser.prepare(rays) precomputes the normal-ray products; every quantity is the same.
+    # NormalRegulariser (and its prepare(rays), which precomputes the normal-ray products) against the
+    # paper's formula on 3D points: cost, gradient, Hessian, and derivatives in the normals and weight.
     h, w = shape
     rng = np.random.default_rng(6)
     normals = rng.normal(size=(h, w, 3))
@@ -302,20 +313,21 @@ def test_prepared_normal_term_is_the_normal_term(shape):
     depth = jnp.asarray(rng.uniform(0.5, 3.0, (h, w)), jnp.float32)
     regulariser = fj.NormalRegulariser(normals, boundaries, weight=37.0)
     prepared = regulariser.prepare(rays)
-    np.testing.assert_allclose(prepared.cost(depth, None), regulariser.cost(depth, rays), rtol=1e-5)
-    np.testing.assert_allclose(prepared.gradient(depth, None), regulariser.gradient(depth, rays), rtol=1e-5)
-    np.testing.assert_allclose(
-        jax.grad(prepared.cost)(depth, None), regulariser.gradient(depth, rays), rtol=1e-4, atol=1e-4
-    )
-    a, b = prepared.hessian(depth, None), regulariser.hessian(depth, rays)
-    np.testing.assert_allclose(a.as_matrix(), b.as_matrix(), rtol=1e-6)
+    want_cost = _paper_normal_cost(depth, normals, boundaries, rays, 37.0)
+    want_grad = jax.grad(_paper_normal_cost)(depth, normals, boundaries, rays, 37.0)
+    for term, r in ((prepared, None), (regulariser, rays)):
+        np.testing.assert_allclose(term.cost(depth, r), want_cost, rtol=1e-5)
+        np.testing.assert_allclose(term.gradient(depth, r), want_grad, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(jax.grad(term.cost)(depth, r), want_grad, rtol=1e-4, atol=1e-4)
+        dense = jax.hessian(lambda d: _paper_normal_cost(d.reshape(h, w), normals, boundaries, rays, 37.0))(
+            depth.ravel()
+        )
+        np.testing.assert_allclose(term.hessian(depth, r).as_matrix(), dense, rtol=1e-4, atol=1e-3)
     # Its derivative in the normals and the weight flows through the precomputation.
     g = jax.grad(
         lambda n, lam: fj.NormalRegulariser(n, boundaries, weight=lam).prepare(rays).cost(depth, None),
         argnums=(0, 1),
     )
-    want = jax.grad(
-        lambda n, lam: fj.NormalRegulariser(n, boundaries, weight=lam).cost(depth, rays), argnums=(0, 1)
-    )
+    want = jax.grad(lambda n, lam: _paper_normal_cost(depth, n, boundaries, rays, lam), argnums=(0, 1))
     for x, y in zip(g(normals, 37.0), want(normals, 37.0), strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-4)
