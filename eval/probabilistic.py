@@ -24,7 +24,6 @@ Per-map values come with sums (``probabilistic_sums``) so that keyframes can be 
 
 from __future__ import annotations
 
-import jax
 import numpy as np
 from jaxtyping import Float
 
@@ -56,8 +55,11 @@ def gt_bins(gt, config: fj.FusionConfig) -> np.ndarray:
 
 def nll_per_pixel(volume, gt, config: fj.FusionConfig, *, density: bool = False) -> np.ndarray:
     """-log p(bin of g) per pixel of ``volume[..., K]``, ``gt[...]``; a density in 1/m with ``density``."""
-    p = _normalised(volume)
-    k = gt_bins(gt, config)
+    return _nll(_normalised(volume), gt_bins(gt, config), config, density)
+
+
+def _nll(p, k, config: fj.FusionConfig, density: bool) -> np.ndarray:
+    """``nll_per_pixel`` of a normalised volume ``p`` and the GT bins ``k``."""
     pk = np.take_along_axis(p, k[..., None], axis=-1)[..., 0]
     out = -np.log(np.maximum(pk, _FLOOR))
     if density:
@@ -66,23 +68,22 @@ def nll_per_pixel(volume, gt, config: fj.FusionConfig, *, density: bool = False)
     return out
 
 
-# Compiled once per map shape: run op by op, the KDE's 64-bin sums were half of the scoring's time.
-_kde_log_pdf = jax.jit(fj.kde_log_pdf, static_argnums=2)
-
-
 def nll_kde_per_pixel(volume, gt, config: fj.FusionConfig) -> np.ndarray:
     """-log f(g) per pixel, f the KDE of ``fusion_jax.kde_log_pdf`` (a density in 1/m)."""
     p = np.asarray(volume, np.float32)
     g = np.asarray(gt, np.float32)
-    return -np.asarray(_kde_log_pdf(p, g, config), np.float64)
+    return -np.asarray(fj.kde_log_pdf(p, g, config), np.float64)  # jit-compiled: once per shape
 
 
 def cdf_at(volume, gt, config: fj.FusionConfig) -> np.ndarray:
     """F(g) per pixel: the ray's CDF, each bin's mass uniform in log-depth (0 below, 1 above the range)."""
-    p = _normalised(volume)
+    return _cdf(_normalised(volume), gt, gt_bins(gt, config), config)
+
+
+def _cdf(p, gt, k, config: fj.FusionConfig) -> np.ndarray:
+    """``cdf_at`` of a normalised volume ``p`` and the GT bins ``k``."""
     e = _log_edges(config)
     logg = np.log(np.clip(np.asarray(gt, np.float64), 1e-12, None))
-    k = gt_bins(gt, config)
     below = np.cumsum(p, axis=-1) - p  # sum_{j<k} p_j
     t = np.clip((logg - e[k]) / (e[k + 1] - e[k]), 0.0, 1.0)
     f = (
@@ -100,8 +101,11 @@ def interval_hits(volume, gt, config: fj.FusionConfig, mass: float) -> np.ndarra
 
 def confidence_and_correct(volume, gt, config: fj.FusionConfig) -> tuple[np.ndarray, np.ndarray]:
     """(max_k p_k, argmax bin == GT bin) per pixel."""
-    p = _normalised(volume)
-    return p.max(axis=-1), np.argmax(p, axis=-1) == gt_bins(gt, config)
+    return _confidence_and_correct(_normalised(volume), gt_bins(gt, config))
+
+
+def _confidence_and_correct(p, k) -> tuple[np.ndarray, np.ndarray]:
+    return p.max(axis=-1), np.argmax(p, axis=-1) == k
 
 
 def reliability_sums(confidence, correct, bins: int = ECE_BINS) -> dict[str, np.ndarray]:
@@ -163,13 +167,16 @@ def probabilistic_sums(volume, gt, config: fj.FusionConfig) -> dict:
     m = valid_mask(gt)
     # The KDE on the whole map (one shape per sequence: one compilation), then its valid pixels.
     nll_kde = nll_kde_per_pixel(volume, np.where(m, gt, 1.0), config)[m]
-    p, g = np.asarray(volume)[m], gt[m]
-    conf, correct = confidence_and_correct(p, g, config)
-    f = cdf_at(p, g, config)
+    # Normalised (float64) and binned once for all the sums below: a quarter of the work of calling
+    # the public per-pixel functions, each of which normalises its volume again.
+    p, g = _normalised(np.asarray(volume)[m]), gt[m]
+    k = gt_bins(g, config)
+    conf, correct = _confidence_and_correct(p, k)
+    f = _cdf(p, g, k, config)
     return {
         "n": float(m.sum()),
-        "nll": float(np.sum(nll_per_pixel(p, g, config))),
-        "nll_density": float(np.sum(nll_per_pixel(p, g, config, density=True))),
+        "nll": float(np.sum(_nll(p, k, config, density=False))),
+        "nll_density": float(np.sum(_nll(p, k, config, density=True))),
         "nll_kde": float(np.sum(nll_kde)),
         "coverage50": float(np.sum((f >= 0.25) & (f <= 0.75))),
         "coverage90": float(np.sum((f >= 0.05) & (f <= 0.95))),

@@ -240,11 +240,15 @@ def _pdf_figure(result: EvaluationResult, config: fj.FusionConfig, path: Path):
         ("photometric", "tab:green", "Photometric"),
         ("fused", "tab:blue", "Fused"),
     ]
+    # Every curve's density on the depth grid from one compiled KDE call (run op by op, 12 calls took
+    # seconds).
+    volumes = np.stack([[k.volumes[name][j] for j in range(len(pixels))] for name, _, _ in rows])
+    grid = np.broadcast_to(volumes[:, :, None, :], volumes.shape[:2] + (len(d), volumes.shape[-1]))
+    densities = np.asarray(fj.kde_pdf(grid, np.broadcast_to(d, grid.shape[:-1]), config))
     fig, axes = plt.subplots(3, len(pixels), figsize=(3.2 * len(pixels), 6.6), sharex=True)
     for j, (y, x) in enumerate(pixels):
-        for i, (name, colour, label) in enumerate(rows):
-            p = k.volumes[name][j]
-            f = np.asarray(fj.kde_pdf(np.broadcast_to(p, (len(d), len(p))), d, config))
+        for i, (_, colour, label) in enumerate(rows):
+            f = densities[i, j]
             ax = axes[i, j]
             ax.plot(d, f, color=colour)
             ax.axvline(float(k.gt[y, x]), color="k", ls="--", lw=1)

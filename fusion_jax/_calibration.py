@@ -41,7 +41,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._config import FusionConfig
 from ._fusion import fuse_log_likelihood, safe_log
-from ._photometric import photometric_log_likelihood
+from ._photometric import masked_ssd
 
 FIELDS = (
     "prior_temperature",
@@ -182,9 +182,44 @@ def calibrated_photometric_log_likelihood(
     calibration: FusionCalibration,
     config: FusionConfig,
 ) -> Float[Array, "*shape K"]:
-    """w_n log((1 - eps) softmax(-SSD / T) + eps / K), with the neutral factor for invalid bins and rays."""
-    log_l = photometric_log_likelihood(ssd, valid, config, calibration.photometric_temperature)
-    log_l = _mix_uniform(log_l, calibration.photometric_outlier_weight)
+    """w_n log((1 - eps) softmax(-SSD / T) + eps / K), with the neutral factor for invalid bins and rays.
+
+    A NaN SSD counts as an invalid bin. Computed in one pass (``calibrated_log_likelihood_of_masked``):
+    the same values as ``photometric_log_likelihood`` mixed with the uniform, to float rounding."""
+    return calibrated_log_likelihood_of_masked(masked_ssd(ssd, valid), frame_index, calibration, config)
+
+
+def calibrated_log_likelihood_of_masked(
+    masked: Float[ArrayLike, "*shape K"],
+    frame_index: Int[ArrayLike, ""],
+    calibration: FusionCalibration,
+    config: FusionConfig,
+) -> Float[Array, "*shape K"]:
+    """``calibrated_photometric_log_likelihood`` of a ``masked_ssd`` (+inf marks an invalid bin).
+
+    With s the ray's smallest valid SSD, x_k = (s - SSD_k) / T, e_k = exp(x_k), S the sum of e over the
+    n valid bins: the neutral factor of an invalid bin is S / n (the mean likelihood of the valid ones),
+    so the softmax of the filled logits is e_k n / (K S) at a valid bin and exactly 1 / K at an invalid
+    one (and at every bin of a ray with no valid bin). One exponential and one logarithm per bin, against
+    three and three for the masked logsumexp, the log-softmax and the uniform mixture one after another.
+    """
+    del config  # the bins are the last axis; T is the calibration's
+    masked = jnp.asarray(masked)
+    k = masked.shape[-1]
+    valid = masked < jnp.inf
+    count = jnp.sum(jnp.where(valid, 1.0, 0.0), axis=-1, keepdims=True)
+    best = jnp.min(masked, axis=-1, keepdims=True)
+    # Finite everywhere (0 at invalid bins, and no inf - inf on a ray with none valid): the derivatives in
+    # T and the SSD stay finite through the branches that are not selected.
+    x = jnp.where(valid, jnp.where(count > 0, best, 0.0) - masked, 0.0) / calibration.photometric_temperature
+    e = jnp.where(valid, jnp.exp(x), 0.0)
+    # S >= 1 when n > 0 (e = 1 at the best bin): log(K S / n) is finite.
+    scale = jnp.maximum(count, 1.0) / (k * jnp.maximum(jnp.sum(e, axis=-1, keepdims=True), 1.0))
+    eps = calibration.photometric_outlier_weight
+    on = eps > 0
+    # As in _mix_uniform: the unused branch is log 1, so eps = 0 is exactly the log-softmax.
+    mixed = jnp.log(jnp.where(on, (1.0 - eps) * e * scale + eps / k, 1.0))
+    log_l = jnp.where(valid, jnp.where(on, mixed, x + jnp.log(scale)), -jnp.log(float(k)))
     return frame_weight(frame_index, calibration) * log_l
 
 

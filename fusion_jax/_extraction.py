@@ -56,14 +56,19 @@ def initial_depth(
     raise ValueError(f"init: got {init!r}, need one of {INITS}")
 
 
+# The start in its own compilation, so that the solver's (seconds on XLA:CPU) is shared by both inits:
+# ``python -m eval`` extracts the same kind of solve from the argmax and from the expected depth.
+_initial_depth = jit(initial_depth)
+
+
 @jit
-def _extract_depth(probabilities, intrinsics, config, regulariser, solver, init):
+def _extract_depth(probabilities, depth0, intrinsics, config, regulariser, solver):
     h, w = config.shape
     rays = intrinsics.rays(h, w)
     cost = ExtractionCost(safe_log(probabilities, config), regulariser.prepare(rays), rays, config)
     # argmax is piecewise constant (zero derivative); the expected depth is smooth: NoSolver and the
     # unrolled PaperGD differentiate through it (see AbstractExtractionSolver.solve).
-    return solver.solve(cost, initial_depth(probabilities, config, init))
+    return solver.solve(cost, depth0)
 
 
 def extract_depth(
@@ -83,7 +88,7 @@ def extract_depth(
     ``NoRegulariser()``; solver: ``StencilNewton()`` (default), ``HierarchicalLBFGS()``, ``PaperGD()``,
     ``NoSolver()``; init: the start, ``"argmax"`` or ``"expected"``.
 
-    Jit-compiled: once per config, solver setting, regulariser type and init; the regulariser's arrays
+    Jit-compiled: once per config, solver setting and regulariser type; the regulariser's arrays
     and weight are traced (a sweep over lambda compiles once). Differentiable w.r.t. the volume, the
     regulariser's normals and weight and the intrinsics (see ``_solvers.py``).
     """
@@ -97,4 +102,5 @@ def extract_depth(
     probabilities = check_array(probabilities, "probabilities", shape=(h, w, config.num_bins), finite=True)
     check_intrinsics(intrinsics)
     regulariser.check_shape((h, w))
-    return _extract_depth(probabilities, intrinsics, config, regulariser, solver, init)
+    depth0 = _initial_depth(probabilities, config, init)
+    return _extract_depth(probabilities, depth0, intrinsics, config, regulariser, solver)

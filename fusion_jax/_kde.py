@@ -20,6 +20,7 @@ from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Float
 
 from ._bins import bin_depths, depth_to_bin
+from ._compile import jit
 from ._config import FusionConfig
 from ._fusion import safe_log
 
@@ -104,6 +105,7 @@ def kde_log_pdf_from_log(
     )
 
 
+@jit
 def kde_log_pdf(
     probabilities: Float[ArrayLike, "*pixels K"], depth: Float[ArrayLike, "*pixels"], config: FusionConfig
 ) -> Float[Array, "*pixels"]:
@@ -111,6 +113,7 @@ def kde_log_pdf(
     return kde_log_pdf_from_log(safe_log(probabilities, config), depth, config)
 
 
+@jit
 def kde_pdf(
     probabilities: Float[ArrayLike, "*pixels K"], depth: Float[ArrayLike, "*pixels"], config: FusionConfig
 ) -> Float[Array, "*pixels"]:

@@ -21,7 +21,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._calibration import (
     FusionCalibration,
-    calibrated_photometric_log_likelihood,
+    calibrated_log_likelihood_of_masked,
     calibrated_prior,
     fuse_warped,
     parallax_weight,
@@ -35,9 +35,10 @@ from ._fusion import fuse, fuse_log_likelihood
 from ._image import normalise_image
 from ._occupancy import warp_distribution
 from ._photometric import (
-    epipolar_steps,
-    fuse_photometric,
+    fuse_masked_ssd,
+    masked_ssd,
     normalised_cost_volume,
+    normalised_cost_volume_and_steps,
     patch_ssd,
     photometric_logits,
 )
@@ -160,19 +161,25 @@ def init_keyframe(
 
 
 @jit
-def _frame_cost_volume(state, keyframe_normalised, reference_normalised, pose, intrinsics, config):
+def _frame_cost_volume(
+    state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
+):
+    """The frame's ``masked_ssd`` (one float array between the two compilations, not two) and, when the
+    calibration weighs frames by parallax, its ``epipolar_steps`` from the same warp (else None)."""
     reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
-    return normalised_cost_volume(
-        keyframe_normalised, reference_normalised, intrinsics, reference_from_keyframe, config
-    )
+    images = (keyframe_normalised, reference_normalised, intrinsics, reference_from_keyframe, config)
+    if calibration is None:
+        return masked_ssd(*normalised_cost_volume(*images)), None
+    ssd, valid, steps = normalised_cost_volume_and_steps(*images)
+    return masked_ssd(ssd, valid), steps
 
 
-def _likelihood_of_ssd(state, ssd, valid, pose, intrinsics, config, calibration):
+def _likelihood_of_ssd(state, masked, steps, config, calibration):
     if calibration is None:
         # Renormalisation per ray makes the likelihood's own normalisation redundant: fuse the logits.
-        return FrameLikelihood(photometric_logits(ssd, valid, config))
-    log_l = calibrated_photometric_log_likelihood(ssd, valid, state.frames_fused, calibration, config)
-    steps = epipolar_steps(intrinsics, relative_pose(state.world_from_keyframe, pose), config)
+        valid = masked < jnp.inf
+        return FrameLikelihood(photometric_logits(jnp.where(valid, masked, 0.0), valid, config))
+    log_l = calibrated_log_likelihood_of_masked(masked, state.frames_fused, calibration, config)
     return FrameLikelihood(log_l, steps, calibration.parallax_scale)
 
 
@@ -191,12 +198,10 @@ def _fused(state, likelihood, config):
 
 
 @jit
-def _fuse_ssd(state, ssd, valid, pose, intrinsics, config, calibration):
+def _fuse_ssd(state, masked, steps, config, calibration):
     if calibration is not None:
-        return _fused(
-            state, _likelihood_of_ssd(state, ssd, valid, pose, intrinsics, config, calibration), config
-        )
-    return _one_more_frame(state, fuse_photometric(state.probabilities, ssd, valid, config))
+        return _fused(state, _likelihood_of_ssd(state, masked, steps, config, calibration), config)
+    return _one_more_frame(state, fuse_masked_ssd(state.probabilities, masked, config))
 
 
 # Each frame is two compilations, not one: the cost volume, then what it becomes. Compiled together,
@@ -205,10 +210,10 @@ def _fuse_ssd(state, ssd, valid, pose, intrinsics, config, calibration):
 
 
 def _add_frame(state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration):
-    ssd, valid = _frame_cost_volume(
-        state, keyframe_normalised, reference_normalised, pose, intrinsics, config
+    masked, steps = _frame_cost_volume(
+        state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
     )
-    return _fuse_ssd(state, ssd, valid, pose, intrinsics, config, calibration)
+    return _fuse_ssd(state, masked, steps, config, calibration)
 
 
 _likelihood_of_ssd_jit = jit(_likelihood_of_ssd)
@@ -217,10 +222,10 @@ _likelihood_of_ssd_jit = jit(_likelihood_of_ssd)
 def _frame_log_likelihood(
     state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
 ):
-    ssd, valid = _frame_cost_volume(
-        state, keyframe_normalised, reference_normalised, pose, intrinsics, config
+    masked, steps = _frame_cost_volume(
+        state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
     )
-    return _likelihood_of_ssd_jit(state, ssd, valid, pose, intrinsics, config, calibration)
+    return _likelihood_of_ssd_jit(state, masked, steps, config, calibration)
 
 
 _fuse_frame = jit(_fused)

@@ -59,11 +59,16 @@ def patch_ssd(
     reference_from_keyframe: jaxlie.SE3,
 ) -> tuple[Float[Array, "H W *D"], Bool[Array, "H W *D"]]:
     """3x3 SSD between the keyframe and the reference warped at each depth hypothesis, and its validity."""
-    h, w, channels = keyframe_normalised.shape
     u, v, z = warp_coordinates(depth, intrinsics, reference_from_keyframe)
+    return _patch_ssd_at(keyframe_normalised, reference_normalised, u, v, z)
+
+
+def _patch_ssd_at(keyframe_normalised, reference_normalised, u, v, z):
+    """``patch_ssd`` at the reference coordinates (u, v) and depths z of ``warp_coordinates``."""
+    h, w, channels = keyframe_normalised.shape
     taps = bilinear_taps(u, v, h, w)
     ok = (z > 1e-6) & taps.valid
-    extra = (None,) * (depth.ndim - 2)
+    extra = (None,) * (u.ndim - 2)
     squared = sum(
         (taps.sample(reference_normalised[..., c]) - keyframe_normalised[(..., c) + extra]) ** 2
         for c in range(channels)
@@ -104,9 +109,28 @@ def normalised_cost_volume(
     building planes with vmap and transposing costs more than the whole warp on CPU). The mapper
     normalises in a separate jit: compiled together with the normalisation, XLA:CPU runs this
     kernel about 2x slower (measured at 256x192x64)."""
-    h, w = keyframe_normalised.shape[:2]
-    depth = jnp.broadcast_to(bin_depths(config).astype(keyframe_normalised.dtype), (h, w, config.num_bins))
-    return patch_ssd(keyframe_normalised, reference_normalised, depth, intrinsics, reference_from_keyframe)
+    u, v, z = warp_coordinates(_bin_grid(keyframe_normalised, config), intrinsics, reference_from_keyframe)
+    return _patch_ssd_at(keyframe_normalised, reference_normalised, u, v, z)
+
+
+def normalised_cost_volume_and_steps(
+    keyframe_normalised: Float[ArrayLike, "H W C"],
+    reference_normalised: Float[ArrayLike, "H W C"],
+    intrinsics: Intrinsics,
+    reference_from_keyframe: jaxlie.SE3,
+    config: FusionConfig,
+) -> tuple[Float[Array, "H W K"], Bool[Array, "H W K"], Float[Array, "H W K"]]:
+    """``normalised_cost_volume`` and ``epipolar_steps`` from one warp of the bin depths (both need the
+    same reference coordinates of every pixel and bin)."""
+    u, v, z = warp_coordinates(_bin_grid(keyframe_normalised, config), intrinsics, reference_from_keyframe)
+    ssd, valid = _patch_ssd_at(keyframe_normalised, reference_normalised, u, v, z)
+    return ssd, valid, _steps_between_bins(u, v, z)
+
+
+def _bin_grid(image, config: FusionConfig) -> Float[Array, "H W K"]:
+    """Every pixel's bin depths, (H, W, K)."""
+    h, w = image.shape[:2]
+    return jnp.broadcast_to(bin_depths(config).astype(image.dtype), (h, w, config.num_bins))
 
 
 def epipolar_steps(
@@ -119,7 +143,11 @@ def epipolar_steps(
     A ray whose steps are far below a pixel cannot tell its bins apart, however low their SSD: it is
     what ``FusionCalibration.parallax_scale`` weighs each frame's evidence by."""
     depth = jnp.broadcast_to(bin_depths(config), (config.height, config.width, config.num_bins))
-    u, v, z = warp_coordinates(depth, intrinsics, reference_from_keyframe)
+    return _steps_between_bins(*warp_coordinates(depth, intrinsics, reference_from_keyframe))
+
+
+def _steps_between_bins(u, v, z):
+    """``epipolar_steps`` from the reference coordinates (u, v) and depths z of every bin (last axis)."""
     ahead = (z[..., 1:] > 1e-6) & (z[..., :-1] > 1e-6)
     step = jnp.where(ahead, jnp.hypot(jnp.diff(u, axis=-1), jnp.diff(v, axis=-1)), 0.0)
     return jnp.concatenate([step, step[..., -1:]], axis=-1)
@@ -159,6 +187,41 @@ def photometric_log_likelihood(
     return jax.nn.log_softmax(photometric_logits(ssd, valid, config, temperature), axis=-1)
 
 
+def masked_ssd(
+    ssd: Float[ArrayLike, "*shape K"], valid: Bool[ArrayLike, "*shape K"]
+) -> Float[Array, "*shape K"]:
+    """SSD_k with +inf at the bins that are not valid (or whose SSD is NaN, e.g. under a NaN pose):
+    the cost volume and its validity in one float array, which ``fuse_masked_ssd`` reads."""
+    ssd = jnp.asarray(ssd)
+    return jnp.where(jnp.asarray(valid) & ~jnp.isnan(ssd), ssd, jnp.inf)
+
+
+def fuse_masked_ssd(
+    probabilities: Float[ArrayLike, "*shape K"], masked: Float[ArrayLike, "*shape K"], config: FusionConfig
+) -> Float[Array, "*shape K"]:
+    """``fuse_photometric`` of a ``masked_ssd`` (+inf marks an invalid bin).
+
+    With s the smallest valid SSD of the ray, e_k = exp((s - SSD_k) / T) is 1 at the best valid bin and
+    exactly 0 at the invalid ones, so the valid bins' sum and the ray's minimum are plain reductions of
+    the two inputs. XLA:CPU writes out every array it reduces: one float input instead of an SSD and a
+    boolean mask (whose masked max and count were two more written arrays) takes the update from about
+    17 to 11 ms at 256x192x64 on the 2-core CPU.
+    """
+    masked = jnp.asarray(masked)
+    valid = masked < jnp.inf
+    count = jnp.sum(jnp.where(valid, 1.0, 0.0), axis=-1, keepdims=True)
+    # A ray with no valid bin keeps p; its minimum (inf) is replaced so that no inf - inf (NaN) reaches
+    # the backward pass through the unselected branch.
+    best = jnp.min(masked, axis=-1, keepdims=True)
+    best = jnp.where(count > 0, best, 0.0)
+    e = jnp.exp((best - masked) * (1.0 / config.photometric_temperature))
+    # e <= 1 at every bin and 1 at the best valid one: the ray's sum is at least max(p, floor) > 0.
+    neutral = jnp.sum(e, axis=-1, keepdims=True) / jnp.maximum(count, 1.0)
+    likelihood = jnp.where(valid, e, jnp.where(count > 0, neutral, 1.0))
+    q = jnp.maximum(probabilities, config.probability_floor) * likelihood
+    return q / jnp.sum(q, axis=-1, keepdims=True)
+
+
 def fuse_photometric(
     probabilities: Float[ArrayLike, "*shape K"],
     ssd: Float[ArrayLike, "*shape K"],
@@ -172,14 +235,6 @@ def fuse_photometric(
     bin, exp(log-mean), is the mean of e over the valid bins, so one exponential per bin gives both, and
     the product needs no log of p: about 1.5x faster than the log-domain pair on XLA:CPU. A NaN SSD (a
     NaN pose under a transformation) counts as an invalid bin; a ray with no valid bin keeps p.
+    Computed as ``fuse_masked_ssd(probabilities, masked_ssd(ssd, valid), config)``.
     """
-    logits = -jnp.asarray(ssd) / config.photometric_temperature
-    valid = jnp.asarray(valid) & ~jnp.isnan(logits)
-    count = jnp.sum(valid.astype(logits.dtype), axis=-1, keepdims=True)
-    m = jnp.max(jnp.where(valid, logits, _NEG), axis=-1, keepdims=True)
-    # e <= 1 at every bin and 1 at the best valid one: the ray's sum is at least max(p, floor) > 0.
-    e = jnp.exp(jnp.where(valid, logits - m, _NEG))
-    neutral = jnp.sum(e, axis=-1, keepdims=True) / jnp.maximum(count, 1.0)
-    likelihood = jnp.where(count > 0, jnp.where(valid, e, neutral), 1.0)
-    q = jnp.maximum(probabilities, config.probability_floor) * likelihood
-    return q / jnp.sum(q, axis=-1, keepdims=True)
+    return fuse_masked_ssd(probabilities, masked_ssd(ssd, valid), config)

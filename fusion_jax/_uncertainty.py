@@ -10,6 +10,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._bins import bin_depths
+from ._compile import jit
 from ._config import FusionConfig
 
 
@@ -18,6 +19,7 @@ def _normalised(probabilities: Float[ArrayLike, "*shape K"]) -> Float[Array, "*s
     return p / jnp.maximum(jnp.sum(p, axis=-1, keepdims=True), 1e-30)
 
 
+@jit
 def depth_std(probabilities: Float[ArrayLike, "*shape K"], config: FusionConfig) -> Float[Array, "*shape"]:
     """The standard deviation of depth under each ray's distribution over the bin depths, in metres."""
     p = _normalised(probabilities)
@@ -26,6 +28,7 @@ def depth_std(probabilities: Float[ArrayLike, "*shape K"], config: FusionConfig)
     return jnp.sqrt(jnp.sum(p * (d - mean) ** 2, axis=-1))
 
 
+@jit
 def entropy(probabilities: Float[ArrayLike, "*shape K"]) -> Float[Array, "*shape"]:
     """-sum_k p_k log p_k per ray, in nats (0 for a one-hot ray, log K for a uniform one)."""
     p = _normalised(probabilities)

@@ -58,6 +58,52 @@ def test_calibration_values_round_trip_and_are_checked():
         fj.add_frame(state, np.zeros((24, 32, 3)), np.eye(4), k, CONFIG, calibration={})
 
 
+def _reference_log_likelihood(ssd, valid, n, c: fj.FusionCalibration):
+    """The calibrated frame log-likelihood written out in float64: invalid bins (and NaN SSDs) take the
+    log-mean of the valid bins' likelihoods, then log-softmax, uniform mixture and frame weight."""
+    valid = valid & ~np.isnan(ssd)
+    logits = -np.where(valid, ssd, 0.0).astype(np.float64) / float(c.photometric_temperature)
+    out = np.zeros(ssd.shape, np.float64)
+    for i in np.ndindex(ssd.shape[:-1]):
+        v, x = valid[i], logits[i]
+        if v.any():
+            m = x[v].max()
+            x = np.where(v, x, m + np.log(np.mean(np.exp(x[v] - m))))
+        else:
+            x = np.zeros_like(x)
+        x = x - x.max()
+        log_softmax = x - np.log(np.sum(np.exp(x)))
+        eps, k = float(c.photometric_outlier_weight), ssd.shape[-1]
+        out[i] = np.log((1 - eps) * np.exp(log_softmax) + eps / k) if eps > 0 else log_softmax
+    return float(c.frame_weight) * (n + 1.0) ** -float(c.frame_discount) * out
+
+
+@pytest.mark.parametrize("eps", [0.0, 0.1])
+def test_calibrated_frame_log_likelihood_is_the_written_out_model(eps):
+    # The one-pass form (from the masked SSD) against the model step by step: invalid bins, a ray with
+    # no valid bin, a NaN SSD, SSDs far apart (exp underflow); and finite derivatives in T, eps and SSD.
+    rng = np.random.default_rng(3)
+    ssd = rng.uniform(0, 30, (6, 16)).astype(np.float32)
+    ssd[0, :3] = [0.0, 800.0, 3000.0]
+    valid = rng.uniform(size=ssd.shape) > 0.3
+    valid[1] = False
+    ssd[2, 4] = np.nan
+    c = fj.FusionCalibration(photometric_temperature=3.0, photometric_outlier_weight=eps, frame_discount=0.5)
+    got = np.asarray(fj.calibrated_photometric_log_likelihood(ssd, valid, 2, c, CONFIG))
+    want = _reference_log_likelihood(ssd, valid, 2, c)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(got[1], -np.log(16) / np.sqrt(3), rtol=1e-6)  # no valid bin: uniform
+
+    def total(temperature, outlier, s):
+        cal = fj.FusionCalibration(photometric_temperature=temperature, photometric_outlier_weight=outlier)
+        return jnp.sum(jnp.tanh(fj.calibrated_photometric_log_likelihood(s, valid, 0, cal, CONFIG)))
+
+    grads = jax.grad(total, (0, 1, 2))(3.0, eps, jnp.asarray(ssd))
+    for g in grads:
+        assert np.all(np.isfinite(np.asarray(g)))
+    assert float(grads[0]) != 0.0
+
+
 def _synthetic_samples(true: fj.FusionCalibration, n=3000, frames=3, k=16, seed=0) -> Samples:
     """Random network logits and SSDs; GT bins drawn from the fused model with the ``true`` values."""
     rng = np.random.default_rng(seed)

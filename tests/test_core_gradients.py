@@ -238,13 +238,13 @@ def test_a_sweep_over_the_weight_compiles_once(monkeypatch):
     import fusion_jax._extraction as extraction
 
     traces = []
-    initial_depth = extraction.initial_depth
+    safe_log = extraction.safe_log  # called once per trace of the solver's compilation
 
     def counting(*args):
         traces.append(1)
-        return initial_depth(*args)
+        return safe_log(*args)
 
-    monkeypatch.setattr(extraction, "initial_depth", counting)
+    monkeypatch.setattr(extraction, "safe_log", counting)
     cfg = fj.FusionConfig(width=W, height=H, num_bins=24, min_depth=0.3, max_depth=1.5, kde_sigma=0.11)
     depths = [
         np.asarray(

@@ -251,3 +251,11 @@ def test_fuse_photometric_is_the_log_domain_update_in_one_pass(shape):
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-9)
     assert_valid_volume(got)
     np.testing.assert_allclose(got.reshape(-1, shape[-1])[1], want.reshape(-1, shape[-1])[1], rtol=1e-6)
+    # Differentiable everywhere, the ray with no valid bin and the NaN SSD included: no inf - inf from
+    # the masked minimum reaches the backward pass.
+    weights = rng.normal(size=shape).astype(np.float32)
+    grads = jax.grad(lambda q, s: jnp.sum(weights * fj.fuse_photometric(q, s, valid, cfg)), (0, 1))(p, ssd)
+    for g in grads:
+        assert np.all(np.isfinite(np.asarray(g)))
+    g_ssd = np.asarray(grads[1])
+    assert np.all(g_ssd[~as_invalid] == 0) and np.any(g_ssd[as_invalid] != 0)  # invalid bins do not count
