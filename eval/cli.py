@@ -176,10 +176,23 @@ def machine_record() -> dict[str, str | int]:
     d = jax.devices()[0]
     return {
         "device": f"{d.platform}:{d.device_kind}",
+        "cpu": cpu_model(),
         "cpu_count": os.cpu_count() or 0,
         "machine": platform.machine(),
         "jax": jax.__version__,
     }
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux's /proc/cpuinfo, else ``platform.processor()``): two 2-core machines
+    of this project differed 1.8x in speed, so a time is only comparable with its CPU named."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
 
 
 def _run(args, out_root: Path, argv=None) -> int:

@@ -115,7 +115,8 @@ def bench_section(runs: list[tuple[str, dict]]) -> list[str]:
     for name, r in runs:
         lines.append(
             f"- `{name}`: {r.get('command', 'python -m eval.bench')}; {r.get('device')}, "
-            f"{r.get('cpu_count')} cores, {r.get('machine')}, jax {r.get('jax')}; {r.get('resolution')}; "
+            f"{r.get('cpu', 'CPU not recorded')}, {r.get('cpu_count')} cores, {r.get('machine')}, "
+            f"jax {r.get('jax')}; {r.get('resolution')}; "
             f"prior: {r.get('prior')}; calibrated settings: {r.get('calibrated_settings', '-')}"
         )
     lines += ["", "| measure | " + " | ".join(n for n, _ in runs) + " |", "|---|" + "---|" * len(runs)]

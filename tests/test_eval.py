@@ -125,6 +125,7 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
     assert summary == metrics and summary["command"].startswith("python -m eval --path ")
     assert summary["command"].endswith("--record")
     assert summary["machine"]["cpu_count"] >= 1 and summary["num_bins"] == 64
+    assert isinstance(summary["machine"]["cpu"], str) and summary["machine"]["cpu"]
     from eval.readme import render
 
     block = render(out)
