@@ -164,8 +164,8 @@ def init_keyframe(
 def _frame_cost_volume(
     state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
 ):
-    """The frame's ``masked_ssd`` (one float array between the two compilations, not two) and, when the
-    calibration weighs frames by parallax, its ``epipolar_steps`` from the same warp (else None)."""
+    """The frame's ``masked_ssd`` (one float array between the two compilations, not two) and, with a
+    calibration (whose frame weight needs the parallax), its ``epipolar_steps`` from the same warp."""
     reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
     images = (keyframe_normalised, reference_normalised, intrinsics, reference_from_keyframe, config)
     if calibration is None:

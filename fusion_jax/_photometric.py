@@ -201,11 +201,11 @@ def fuse_masked_ssd(
 ) -> Float[Array, "*shape K"]:
     """``fuse_photometric`` of a ``masked_ssd`` (+inf marks an invalid bin).
 
-    With s the smallest valid SSD of the ray, e_k = exp((s - SSD_k) / T) is 1 at the best valid bin and
-    exactly 0 at the invalid ones, so the valid bins' sum and the ray's minimum are plain reductions of
-    the two inputs. XLA:CPU writes out every array it reduces: one float input instead of an SSD and a
-    boolean mask (whose masked max and count were two more written arrays) takes the update from about
-    17 to 11 ms at 256x192x64 on the 2-core CPU.
+    With s the ray's smallest valid SSD (a plain minimum: invalid bins are +inf), e_k = exp((s - SSD_k) /
+    T) is 1 at the best valid bin and exactly 0 at the invalid ones, so the sum of e is the valid bins'
+    sum without a mask. XLA:CPU writes out every array it reduces: reading one float array instead of an
+    SSD and a boolean mask (whose masked maximum was one more written array) took the mapper's update
+    from about 17 to 14 ms at 256x192x64 on the 2-core CPU.
     """
     masked = jnp.asarray(masked)
     valid = masked < jnp.inf
