@@ -41,7 +41,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._config import FusionConfig
 from ._fusion import fuse_log_likelihood, safe_log
-from ._photometric import masked_ssd
+from ._photometric import masked_exponentials, masked_ssd
 
 FIELDS = (
     "prior_temperature",
@@ -204,15 +204,8 @@ def calibrated_log_likelihood_of_masked(
     three and three for the masked logsumexp, the log-softmax and the uniform mixture one after another.
     """
     del config  # the bins are the last axis; T is the calibration's
-    masked = jnp.asarray(masked)
-    k = masked.shape[-1]
-    valid = masked < jnp.inf
-    count = jnp.sum(jnp.where(valid, 1.0, 0.0), axis=-1, keepdims=True)
-    best = jnp.min(masked, axis=-1, keepdims=True)
-    # Finite everywhere (0 at invalid bins, and no inf - inf on a ray with none valid): the derivatives in
-    # T and the SSD stay finite through the branches that are not selected.
-    x = jnp.where(valid, jnp.where(count > 0, best, 0.0) - masked, 0.0) / calibration.photometric_temperature
-    e = jnp.where(valid, jnp.exp(x), 0.0)
+    k = jnp.shape(masked)[-1]
+    valid, count, x, e = masked_exponentials(masked, calibration.photometric_temperature)
     # S >= 1 when n > 0 (e = 1 at the best bin): log(K S / n) is finite.
     scale = jnp.maximum(count, 1.0) / (k * jnp.maximum(jnp.sum(e, axis=-1, keepdims=True), 1.0))
     eps = calibration.photometric_outlier_weight

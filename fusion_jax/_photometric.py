@@ -109,7 +109,8 @@ def normalised_cost_volume(
     building planes with vmap and transposing costs more than the whole warp on CPU). The mapper
     normalises in a separate jit: compiled together with the normalisation, XLA:CPU runs this
     kernel about 2x slower (measured at 256x192x64)."""
-    u, v, z = warp_coordinates(_bin_grid(keyframe_normalised, config), intrinsics, reference_from_keyframe)
+    grid = _bin_grid(*keyframe_normalised.shape[:2], config, keyframe_normalised.dtype)
+    u, v, z = warp_coordinates(grid, intrinsics, reference_from_keyframe)
     return _patch_ssd_at(keyframe_normalised, reference_normalised, u, v, z)
 
 
@@ -122,15 +123,15 @@ def normalised_cost_volume_and_steps(
 ) -> tuple[Float[Array, "H W K"], Bool[Array, "H W K"], Float[Array, "H W K"]]:
     """``normalised_cost_volume`` and ``epipolar_steps`` from one warp of the bin depths (both need the
     same reference coordinates of every pixel and bin)."""
-    u, v, z = warp_coordinates(_bin_grid(keyframe_normalised, config), intrinsics, reference_from_keyframe)
+    grid = _bin_grid(*keyframe_normalised.shape[:2], config, keyframe_normalised.dtype)
+    u, v, z = warp_coordinates(grid, intrinsics, reference_from_keyframe)
     ssd, valid = _patch_ssd_at(keyframe_normalised, reference_normalised, u, v, z)
     return ssd, valid, _steps_between_bins(u, v, z)
 
 
-def _bin_grid(image, config: FusionConfig) -> Float[Array, "H W K"]:
+def _bin_grid(h: int, w: int, config: FusionConfig, dtype=jnp.float32) -> Float[Array, "H W K"]:
     """Every pixel's bin depths, (H, W, K)."""
-    h, w = image.shape[:2]
-    return jnp.broadcast_to(bin_depths(config).astype(image.dtype), (h, w, config.num_bins))
+    return jnp.broadcast_to(bin_depths(config).astype(dtype), (h, w, config.num_bins))
 
 
 def epipolar_steps(
@@ -142,8 +143,8 @@ def epipolar_steps(
     makes (the last bin repeats its neighbour's); 0 where either depth is behind the reference camera.
     A ray whose steps are far below a pixel cannot tell its bins apart, however low their SSD: it is
     what ``FusionCalibration.parallax_scale`` weighs each frame's evidence by."""
-    depth = jnp.broadcast_to(bin_depths(config), (config.height, config.width, config.num_bins))
-    return _steps_between_bins(*warp_coordinates(depth, intrinsics, reference_from_keyframe))
+    grid = _bin_grid(config.height, config.width, config)
+    return _steps_between_bins(*warp_coordinates(grid, intrinsics, reference_from_keyframe))
 
 
 def _steps_between_bins(u, v, z):
@@ -196,6 +197,24 @@ def masked_ssd(
     return jnp.where(jnp.asarray(valid) & ~jnp.isnan(ssd), ssd, jnp.inf)
 
 
+def masked_exponentials(
+    masked: Float[ArrayLike, "*shape K"], temperature
+) -> tuple[
+    Bool[Array, "*shape K"], Float[Array, "*shape 1"], Float[Array, "*shape K"], Float[Array, "*shape K"]
+]:
+    """(valid, n, x, e) of a ``masked_ssd``: the valid bins, their count per ray, x_k = (s - SSD_k) / T
+    with s the ray's smallest valid SSD (0 at invalid bins) and e_k = exp(x_k) (exactly 0 at invalid bins).
+
+    x and e are finite everywhere (no inf - inf, also on a ray with no valid bin), so derivatives in T
+    and the SSD stay finite through the branches that are not selected."""
+    masked = jnp.asarray(masked)
+    valid = masked < jnp.inf
+    count = jnp.sum(jnp.where(valid, 1.0, 0.0), axis=-1, keepdims=True)
+    best = jnp.where(count > 0, jnp.min(masked, axis=-1, keepdims=True), 0.0)
+    x = jnp.where(valid, best - masked, 0.0) / temperature
+    return valid, count, x, jnp.where(valid, jnp.exp(x), 0.0)
+
+
 def fuse_masked_ssd(
     probabilities: Float[ArrayLike, "*shape K"], masked: Float[ArrayLike, "*shape K"], config: FusionConfig
 ) -> Float[Array, "*shape K"]:
@@ -207,14 +226,7 @@ def fuse_masked_ssd(
     SSD and a boolean mask (whose masked maximum was one more written array) took the mapper's update
     from about 17 to 14 ms at 256x192x64 on the 2-core CPU.
     """
-    masked = jnp.asarray(masked)
-    valid = masked < jnp.inf
-    count = jnp.sum(jnp.where(valid, 1.0, 0.0), axis=-1, keepdims=True)
-    # A ray with no valid bin keeps p; its minimum (inf) is replaced so that no inf - inf (NaN) reaches
-    # the backward pass through the unselected branch.
-    best = jnp.min(masked, axis=-1, keepdims=True)
-    best = jnp.where(count > 0, best, 0.0)
-    e = jnp.exp((best - masked) * (1.0 / config.photometric_temperature))
+    valid, count, _, e = masked_exponentials(masked, config.photometric_temperature)
     # e <= 1 at every bin and 1 at the best valid one: the ray's sum is at least max(p, floor) > 0.
     neutral = jnp.sum(e, axis=-1, keepdims=True) / jnp.maximum(count, 1.0)
     likelihood = jnp.where(valid, e, jnp.where(count > 0, neutral, 1.0))
