@@ -224,11 +224,11 @@ def main(argv=None) -> int:
         cal = source.calibration
         cal_state = fj.init_keyframe(kf.image, kf.pose, prior, config, calibration=cal)
         r["photometric_update_calibrated_ms"] = median_ms(
-            lambda: fj.add_frame(cal_state, ref.image, ref.pose, k, config, calibration=cal).probabilities,
+            lambda: fj.add_frame(cal_state, ref.image, ref.pose, k, config).probabilities,
             args.repeats,
         )
         for f in frames[1:]:
-            cal_state = fj.add_frame(cal_state, f.image, f.pose, k, config, calibration=cal)
+            cal_state = fj.add_frame(cal_state, f.image, f.pose, k, config)
         r["extraction_calibrated_lambda"] = lam
         r["calibrated_settings"] = (
             f"lambda_normal = {lam:g}, likelihood calibration: {source.calibration_name}"

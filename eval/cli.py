@@ -77,6 +77,12 @@ def build_parser() -> argparse.ArgumentParser:
         "none) or the paper's (raw network prior, softmax(-SSD / 2) per frame, independent frames)",
     )
     p.add_argument(
+        "--no-scale-adapt",
+        action="store_true",
+        help="keep the network's metric scale (the paper's prior); default: the checkpoint's fitted "
+        "scale-adaptive prior, whose scale each keyframe estimates from its frames",
+    )
+    p.add_argument(
         "--strict",
         action="store_true",
         help="an RGB frame that gets no depth frame in the association is an error (default: skipped "
@@ -205,7 +211,9 @@ def _run(args, out_root: Path, argv=None) -> int:
         name, sequence = load_sequence(args, config)
         prior_source = make_prior_source(args.prior, config, args.checkpoint)
         if args.calibration == "paper":
-            prior_source.calibration, prior_source.calibration_name = None, "paper"
+            prior_source.calibration, prior_source.calibration_name = fj.PaperLikelihood(), "paper"
+        if args.no_scale_adapt:
+            prior_source.scale_model, prior_source.scale_name = fj.FixedScale(), "fixed"
         lambda_normal = next(
             lam
             for lam in (args.lambda_normal, prior_source.lambda_normal, fj.NormalRegulariser.paper_weight)

@@ -16,9 +16,12 @@ class PriorSource:
     name: str = "uniform"
     # The normal-term weight that suits this source's normals (None: keep the config's, the paper's 1e7).
     lambda_normal: float | None = None
-    # The fitted likelihood calibration of `python -m train.calibrate_fusion` (None: the paper's model).
-    calibration: fj.FusionCalibration | None = None
+    # The likelihood model: the paper's, or the fitted calibration of `python -m train.calibrate_fusion`.
+    calibration: fj.AbstractLikelihood = fj.PaperLikelihood()
     calibration_name: str = "paper"
+    # The prior's scale: fixed (the paper's), or adapted to the sequence (`python -m train.calibrate_scale`).
+    scale_model: fj.AbstractScaleModel = fj.FixedScale()
+    scale_name: str = "fixed"
 
     def __init__(self, config: fj.FusionConfig):
         self.config = config
@@ -49,11 +52,19 @@ class NetworkPriorSource(PriorSource):
         if "lambda_normal" in meta:  # written by `python -m train.calibrate`
             self.lambda_normal = float(meta["lambda_normal"])
         try:  # written by `python -m train.calibrate_fusion`
-            self.calibration = self.network.fusion_calibration
+            self.calibration = self.network.likelihood
         except (TypeError, ValueError) as e:
             raise DataError(f"{self.name}: bad fusion_calibration in the checkpoint ({e})") from None
-        if self.calibration is not None:
+        if "fusion_calibration" in meta:
             self.calibration_name = f"fitted ({meta['fusion_calibration'].get('model', '?')})"
+        try:  # written by `python -m train.calibrate_scale`
+            self.scale_model = self.network.scale_model
+        except (TypeError, ValueError) as e:
+            raise DataError(f"{self.name}: bad scale_adaptation in the checkpoint ({e})") from None
+        if "scale_adaptation" in meta:
+            self.scale_name = "adaptive (" + ", ".join(
+                f"{k} {v:.3g}" for k, v in self.scale_model.to_dict().items()
+            ) + ")"
 
     def __call__(self, image, intrinsics: fj.Intrinsics) -> fj.Prior:
         return self.network.predict(image, intrinsics)

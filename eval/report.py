@@ -19,6 +19,7 @@ from .run import EvaluationResult  # noqa: E402
 ROW_NAMES = {
     "fusion": {
         "network": "Network-Only",
+        "network_scaled": "Network-Only (scale-adapted)",
         "constant": "Constant prior (training histogram)",
         "photometric": "Photometric-Only",
         "fused": "Fused",
@@ -78,7 +79,7 @@ def tables_from_metrics(m: dict, heading: str = "#") -> str:
         f"wall time {m['wall_time_s']:.1f} s",
         "",
         f"Prior: `{m['prior']}`; normal-term weight lambda = {m['lambda_normal']:g}; "
-        f"likelihood calibration: {m['calibration']}. "
+        f"likelihood calibration: {m['calibration']}; prior scale: {m.get('scale_model', 'fixed')}. "
         "Metrics are averaged over keyframes (pooled figures in metrics.json).",
         "",
     ]
@@ -147,6 +148,8 @@ def metrics_json(result: EvaluationResult, sequence: str) -> dict:
         prior=result.prior,
         lambda_normal=result.lambda_normal,
         calibration=result.calibration,
+        scale_model=result.scale_model,
+        scale=scale_summary(result),
         sequence=sequence,
         num_bins=u_bins(result.keyframes[0]) if result.keyframes else None,
         command=result.command,
@@ -166,6 +169,7 @@ def metrics_json(result: EvaluationResult, sequence: str) -> dict:
                 "index": k.index,
                 "frames_fused": k.frames_fused,
                 "fused_l1_rel": k.metrics[("fusion", "fused")]["l1_rel"],
+                "scale": k.scale,
                 "rows": {
                     f"{t}/{r}": {**k.metrics[(t, r)], **k.solves[(t, r)], **k.probabilistic.get((t, r), {})}
                     for (t, r) in k.metrics
@@ -176,6 +180,21 @@ def metrics_json(result: EvaluationResult, sequence: str) -> dict:
         ],
     )
     return json.loads(json.dumps(out, default=float).replace("NaN", "null"))
+
+
+def scale_summary(result: EvaluationResult) -> dict:
+    """The prior's scale over the sequence: the last keyframe's estimate (the sequence's), and the
+    correlation over keyframes of the estimated log scale with the oracle's (a diagnostic from GT)."""
+    rows = [k.scale for k in result.keyframes if k.scale.get("oracle_median_ratio")]
+    out = {"final_factor": result.keyframes[-1].scale["factor"] if result.keyframes else None}
+    if len(rows) >= 3:
+        est = np.log([r["factor"] for r in rows])
+        oracle = np.log([r["oracle_median_ratio"] for r in rows])
+        out["oracle_median_ratio_mean"] = float(np.exp(np.mean(oracle)))
+        out["log_error_rms"] = float(np.sqrt(np.mean(np.square(est - oracle))))
+        ok = np.std(est) > 0 and np.std(oracle) > 0
+        out["correlation"] = float(np.corrcoef(est, oracle)[0, 1]) if ok else None
+    return out
 
 
 def u_bins(k) -> int:

@@ -5,10 +5,17 @@ table compares the same keyframes:
 
     volume          prior                   photometric frames   warping
     network         network                 no                   -
+    network_scaled  network, scale-adapted  only for its scale   -
     constant        training histogram      no                   -
     photometric     uniform                 yes                  yes
-    fused           network                 yes                  yes
-    fused_nowarp    network                 yes                  no
+    fused           network, scale-adapted  yes                  yes
+    fused_nowarp    network, scale-adapted  yes                  no
+
+"scale-adapted": the prior source's scale model (``fj.ScaleAdaptation`` for the shipped network, whose
+estimate of the prior's scale the fused frames update; ``fj.FixedScale()`` with ``--no-scale-adapt``, and
+then network_scaled is the network row again). network_scaled is the fused volume's prior alone at its
+final scale estimate (``fj.prior_volume``): what the frames taught the prior's scale, without their depth
+evidence.
 
 Every keyframe's depth maps are extracted after its last reference frame (see VARIANTS for the
 extraction of each table row) and compared with the keyframe's ground-truth depth.
@@ -21,6 +28,7 @@ import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 
+import equinox as eqx
 import jax
 import numpy as np
 from tqdm import tqdm
@@ -47,6 +55,7 @@ VARIANTS: dict[
     tuple[str, str], tuple[str, type[fj.AbstractRegulariser], str, fj.AbstractExtractionSolver]
 ] = {
     ("fusion", "network"): ("network", fj.NormalRegulariser, "argmax", _NEWTON),
+    ("fusion", "network_scaled"): ("network_scaled", fj.NormalRegulariser, "argmax", _NEWTON),
     ("fusion", "constant"): ("constant", fj.NormalRegulariser, "argmax", _NEWTON),
     ("fusion", "photometric"): ("photometric", fj.NormalRegulariser, "expected", _NEWTON),
     ("fusion", "fused"): ("fused", fj.NormalRegulariser, "argmax", _NEWTON),
@@ -72,6 +81,9 @@ class KeyframeResult:
     solves: dict[tuple[str, str], dict[str, int | bool]]  # each row's extraction: steps, converged
     image: np.ndarray
     gt: np.ndarray
+    # The fused volume's estimate of the prior's scale (factor and std of its log), and, as a diagnostic
+    # only (never read by the method), the oracle: median(GT) / median(network-only expected depth).
+    scale: dict[str, float]
     depths: dict[tuple[str, str], np.ndarray]
     pixels: np.ndarray  # (4, 2) probe pixels (y, x)
     volumes: dict[str, np.ndarray]  # each volume's distributions at the probe pixels
@@ -91,6 +103,7 @@ class EvaluationResult:
     prior: str
     lambda_normal: float | None = None
     calibration: str = "paper"
+    scale_model: str = "fixed"
     # Wall time of each stage, in seconds: network (priors), photometric (add_frame and the keyframe
     # policy's inlier test), warping (new keyframes from old volumes), extraction.
     stage_times_s: dict[str, float] = dataclasses.field(default_factory=dict)
@@ -185,18 +198,24 @@ class _Keyframe:
         constant = prior_source.constant(prior)
         image, pose = frame.image, frame.pose
         warp = "warping" if previous is not None else "photometric"
-        # The likelihood calibration (None: the paper's); the constant-prior baseline stays raw.
+        # The likelihood model (the paper's or the fitted one); the constant-prior baseline stays raw.
         self.calibration = cal = prior_source.calibration
+        self.scale_model = scale = prior_source.scale_model
+        # The sequence's running scale estimate lives in the fused chain; the no-warp ablation gets it too
+        # (it leaves out the warped volume, not what the sequence taught about the prior's scale).
+        handed = None if previous is None else scale.handover(previous.states["fused"].scale)
         self.states = {
             "network": fj.init_keyframe(image, pose, prior, config, calibration=cal),
-            "photometric": self._warped_start("photometric", photometric_prior, previous, warp),
-            "fused": self._warped_start("fused", prior, previous, warp),
-            "fused_nowarp": fj.init_keyframe(image, pose, prior, config, calibration=cal),
+            "photometric": self._warped_start("photometric", photometric_prior, previous, warp, fj.FixedScale()),
+            "fused": self._warped_start("fused", prior, previous, warp, scale),
+            "fused_nowarp": fj.init_keyframe(
+                image, pose, prior, config, calibration=cal, scale=scale, scale_prior=handed
+            ),
         }
         if constant is not None:
             self.states["constant"] = fj.init_keyframe(image, pose, constant, config)
 
-    def _warped_start(self, name: str, prior, previous: _Keyframe | None, stage: str):
+    def _warped_start(self, name: str, prior, previous: _Keyframe | None, stage: str, scale):
         """The volume ``name`` of a new keyframe: ``prior`` fused with the previous keyframe's, warped."""
         return self.clock.run(
             stage,
@@ -208,6 +227,7 @@ class _Keyframe:
             previous=previous and previous.states[name],
             intrinsics=self.frame.intrinsics,
             calibration=self.calibration,
+            scale=scale,
         )
 
     @property
@@ -225,7 +245,6 @@ class _Keyframe:
             frame.pose,
             frame.intrinsics,
             self.config,
-            calibration=self.calibration,
         )
         for name in PHOTOMETRIC_VOLUMES:
             self.states[name] = self.clock.run(
@@ -234,6 +253,9 @@ class _Keyframe:
 
     def finish(self, pixels: np.ndarray) -> KeyframeResult:
         gt = self.frame.depth
+        fused = self.states["fused"]
+        # The scale-adapted prior alone: the fused keyframe's prior factor at its final scale estimate.
+        self.states["network_scaled"] = eqx.tree_at(lambda s: s.probabilities, fused, fj.prior_volume(fused))
         metrics, sums, depths, solves, cache = {}, {}, {}, {}, {}
         scores, probabilistic, sparsification = {}, {}, {}
         rows = {key: spec for key, spec in VARIANTS.items() if spec[0] in self.states}
@@ -266,6 +288,13 @@ class _Keyframe:
                 fj.argmax_depth(self.states[name].probabilities, self.config)
             )
         volumes = {n: np.asarray(s.probabilities)[pixels[:, 0], pixels[:, 1]] for n, s in self.states.items()}
+        network_depth = np.asarray(fj.expected_depth(self.states["network"].probabilities, self.config))
+        ok = (gt > 0) & np.isfinite(gt)
+        scale = {
+            "factor": float(fused.scale.factor),
+            "log_std": float(fused.scale.std),
+            "oracle_median_ratio": float(np.median(gt[ok]) / np.median(network_depth[ok])) if ok.any() else None,
+        }
         return KeyframeResult(
             self.index,
             self.frame.name,
@@ -275,6 +304,7 @@ class _Keyframe:
             solves,
             self.frame.image,
             gt,
+            scale,
             depths,
             pixels,
             volumes,
@@ -357,5 +387,6 @@ def _evaluate(frames, prior_source, config, lambda_normal, progress, clock, star
         prior_source.name,
         stage_times_s=clock.times,
         calibration=prior_source.calibration_name,
+        scale_model=prior_source.scale_name,
         lambda_normal=lambda_normal,
     )

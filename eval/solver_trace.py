@@ -41,13 +41,13 @@ def main(argv=None) -> int:
     frames = load_tum(folder, config=config, max_frames=4).frames
     kf, k = frames[0], frames[0].intrinsics
     source = NetworkPriorSource(config, args.checkpoint)
-    cal = None if args.paper else source.calibration
+    cal = fj.PaperLikelihood() if args.paper else source.calibration
     lam = fj.NormalRegulariser.paper_weight
     if not args.paper and source.lambda_normal is not None:
         lam = source.lambda_normal
     state = fj.init_keyframe(kf.image, kf.pose, source(kf.image, k), config, calibration=cal)
     for f in frames[1:]:
-        state = fj.add_frame(state, f.image, f.pose, k, config, calibration=cal)
+        state = fj.add_frame(state, f.image, f.pose, k, config)
     print(f"lambda_normal = {lam:g}, likelihood: {'paper' if cal is None else 'calibrated'}")
 
     h, w = config.shape

@@ -19,7 +19,6 @@ from ._calibration import calibrated_prior as calibrated_prior
 from ._calibration import calibrated_prior_log as calibrated_prior_log
 from ._calibration import frame_weight as frame_weight
 from ._calibration import fuse_warped as fuse_warped
-from ._calibration import parallax_weight as parallax_weight
 from ._camera import Intrinsics as Intrinsics
 from ._camera import as_pose as as_pose
 from ._camera import backproject as backproject
@@ -35,7 +34,10 @@ from ._image import normalise_image as normalise_image
 from ._kde import kde_log_pdf as kde_log_pdf
 from ._kde import kde_neg_log_pdf_curvature as kde_neg_log_pdf_curvature
 from ._kde import kde_pdf as kde_pdf
-from ._mapper import FrameLikelihood as FrameLikelihood
+from ._likelihood import AbstractLikelihood as AbstractLikelihood
+from ._likelihood import FrameLikelihood as FrameLikelihood
+from ._likelihood import PaperLikelihood as PaperLikelihood
+from ._likelihood import parallax_weight as parallax_weight
 from ._mapper import KeyframeState as KeyframeState
 from ._mapper import add_frame as add_frame
 from ._mapper import frame_log_likelihood as frame_log_likelihood
@@ -43,6 +45,7 @@ from ._mapper import fuse_frame as fuse_frame
 from ._mapper import init_keyframe as init_keyframe
 from ._mapper import inlier_fraction as inlier_fraction
 from ._mapper import needs_new_keyframe as needs_new_keyframe
+from ._mapper import prior_volume as prior_volume
 from ._newton import AbstractCoupling as AbstractCoupling
 from ._newton import StencilQuasiNewton as StencilQuasiNewton
 from ._occupancy import distribution_to_occupancy as distribution_to_occupancy
@@ -69,6 +72,12 @@ from ._regularisers import AbstractRegulariser as AbstractRegulariser
 from ._regularisers import NoRegulariser as NoRegulariser
 from ._regularisers import NormalRegulariser as NormalRegulariser
 from ._regularisers import TVRegulariser as TVRegulariser
+from ._scale import AbstractScaleModel as AbstractScaleModel
+from ._scale import FixedScale as FixedScale
+from ._scale import ScaleAdaptation as ScaleAdaptation
+from ._scale import ScaleEstimate as ScaleEstimate
+from ._scale import estimate_prior_scale as estimate_prior_scale
+from ._scale import scale_log_posterior as scale_log_posterior
 from ._solvers import SOLVERS as SOLVERS
 from ._solvers import AbstractExtractionSolver as AbstractExtractionSolver
 from ._solvers import Extraction as Extraction

@@ -28,19 +28,19 @@ and a low SSD says nothing about depth (a nearly pure rotation, as in TUM fr1/rp
 Every parameter is a float leaf of the pytree, so sweeping or differentiating them (``train/
 calibrate_fusion.py`` fits them with optax through these functions) never recompiles. ``paper()`` gives
 tau = 1, alpha = 0, T = 2 (``FusionConfig.photometric_temperature``), eps = 0, w = 1, beta = 0, gamma = 1,
-s0 = 0: the paper's model. The mapper's default (``calibration=None``) runs the paper's update in one pass
-(``fuse_photometric``), equal to it up to float rounding.
+s0 = 0: the paper's model, the same values as ``PaperLikelihood()`` (``_likelihood.py``) through this
+general path.
 """
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from ._config import FusionConfig
 from ._fusion import fuse_log_likelihood, safe_log
+from ._likelihood import AbstractLikelihood, FrameLikelihood, parallax_weight
 from ._photometric import masked_exponentials, masked_ssd
 
 FIELDS = (
@@ -55,8 +55,11 @@ FIELDS = (
 )
 
 
-class FusionCalibration(eqx.Module):
-    """The fitted likelihood parameters (see the module docstring); every field a float scalar leaf."""
+class FusionCalibration(AbstractLikelihood):
+    """The fitted likelihood parameters (see the module docstring); every field a float scalar leaf.
+
+    As an ``AbstractLikelihood``: ``prior_log`` is log q, ``warped_log`` gamma log p_warp and ``frame``
+    w_n log l_n with the parallax steps for rho_n."""
 
     prior_temperature: Float[Array, ""]
     prior_uniform_weight: Float[Array, ""]
@@ -120,6 +123,20 @@ class FusionCalibration(eqx.Module):
             if not v[k] >= 0:
                 raise ValueError(f"calibration {k} must be >= 0, got {v[k]}")
 
+    def prior_log(self, probabilities, config):
+        return calibrated_prior_log(probabilities, self, config)
+
+    def warped_log(self, warped, config):
+        return self.warp_weight * safe_log(warped, config)
+
+    def frame(self, masked, steps, frame_index, config):
+        log_l = calibrated_log_likelihood_of_masked(masked, frame_index, self, config)
+        return FrameLikelihood(log_l, steps, self.parallax_scale)
+
+    @property
+    def needs_steps(self) -> bool:
+        return True
+
 
 def _mix_uniform(log_p: Float[Array, "*shape K"], weight: Float[ArrayLike, ""]) -> Float[Array, "*shape K"]:
     """log((1 - a) p + a / K), and exactly log p when a = 0 (both branches finite: no NaN gradients)."""
@@ -160,19 +177,6 @@ def frame_weight(frame_index: Int[ArrayLike, ""], calibration: FusionCalibration
     """w_n = w (n + 1)^(-beta): the weight of the n-th (0-based) reference frame's log-likelihood."""
     n = jnp.asarray(frame_index, jnp.float32)
     return calibration.frame_weight * jnp.power(n + 1.0, -calibration.frame_discount)
-
-
-def parallax_weight(
-    probabilities: Float[ArrayLike, "*shape K"],
-    steps: Float[ArrayLike, "*shape K"],
-    parallax_scale: Float[ArrayLike, ""],
-) -> Float[Array, "*shape 1"]:
-    """rho = s^2 / (s^2 + s0^2) per ray, s = sum_k p(k) step_k its expected parallax per bin (pixels);
-    exactly 1 when s0 = 0 (both branches finite: no NaN gradients)."""
-    s2 = jnp.square(jnp.sum(probabilities * steps, axis=-1, keepdims=True))
-    s0 = jnp.asarray(parallax_scale, jnp.float32)
-    on = s0 > 0
-    return jnp.where(on, s2 / jnp.where(on, s2 + jnp.square(s0), 1.0), 1.0)
 
 
 def calibrated_photometric_log_likelihood(

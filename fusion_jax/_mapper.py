@@ -15,41 +15,41 @@ config is static) and differentiable in the images, poses and prior. The depth m
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import jaxlie
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from ._calibration import (
-    FusionCalibration,
-    calibrated_log_likelihood_of_masked,
-    calibrated_prior,
-    fuse_warped,
-    parallax_weight,
-)
+from ._bins import scale_depth_distribution
 from ._camera import Intrinsics, as_pose, check_intrinsics, relative_pose
 from ._checks import check_array
 from ._compile import jit
 from ._config import FusionConfig
 from ._extraction import argmax_depth
-from ._fusion import fuse, fuse_log_likelihood
 from ._image import normalise_image
+from ._likelihood import PAPER_LIKELIHOOD, AbstractLikelihood, FrameLikelihood
 from ._occupancy import warp_distribution
-from ._photometric import (
-    fuse_masked_ssd,
-    masked_ssd,
-    normalised_cost_volume,
-    normalised_cost_volume_and_steps,
-    patch_ssd,
-    photometric_logits,
-)
+from ._photometric import masked_ssd, normalised_cost_volume, normalised_cost_volume_and_steps, patch_ssd
 from ._prior import Prior
+from ._scale import FIXED_SCALE, AbstractScaleModel, ScaleEstimate
 
 
 class KeyframeState(eqx.Module):
-    """One keyframe: its image and pose, its probability volume, its prior and how many frames it fused.
+    """One keyframe: its image and pose, its probability volume and the factors it is made of.
 
-    ``normalised`` is ``normalise_image(image)``, computed once when the keyframe is made: every frame's
-    cost volume and inlier test compare against it."""
+    The volume is the normalised sum of three log-factors per ray, kept apart so that the prior can be
+    rebuilt at another scale exactly (``_scale.py``), with nothing approximated:
+
+        probabilities = softmax_k(prior_log + warped_log + evidence)
+
+    ``prior_log``: ``likelihood.prior_log`` of the network's distribution ``prior.probabilities`` at the
+    scale ``scale.factor``; ``warped_log``: ``likelihood.warped_log`` of the previous keyframe's volume
+    warped into this one (0 for none); ``evidence``: the sum of the fused frames' weighted
+    log-likelihoods (its largest value per ray is 0). ``scale`` is the posterior of log s after the
+    frames fused so far, ``scale_prior`` its prior (from the sequence's previous keyframe);
+    ``likelihood`` and ``scale_model`` are the keyframe's models, which every later call uses.
+    ``normalised`` is ``normalise_image(image)``, computed once: every frame's cost volume and inlier test
+    compare against it."""
 
     image: Float[Array, "H W 3"]
     normalised: Float[Array, "H W 3"]
@@ -57,27 +57,13 @@ class KeyframeState(eqx.Module):
     probabilities: Float[Array, "H W K"]
     prior: Prior
     frames_fused: Int[Array, ""]
-
-
-class FrameLikelihood(eqx.Module):
-    """One reference frame's evidence about a keyframe's rays, as ``frame_log_likelihood`` makes it.
-
-    ``log_likelihood`` is log l(k) per bin (up to a per-ray constant). With a calibration whose
-    ``parallax_scale`` s0 is set, ``steps`` holds the parallax per bin (``epipolar_steps``, pixels), and
-    ``fuse_frame`` weighs the evidence of each ray by rho = s^2 / (s^2 + s0^2), s the mean step under the
-    volume it fuses into: the weight depends on that volume, the rest of the frame's evidence does not,
-    so one ``FrameLikelihood`` serves every volume of a keyframe. ``steps`` None: weight 1. (Shapes
-    (H, W, K) in the mapper; any (..., K) works, e.g. sampled pixels in ``train.calibrate_fusion``.)"""
-
-    log_likelihood: Float[Array, "*shape K"]
-    steps: Float[Array, "*shape K"] | None = None
-    parallax_scale: Float[Array, ""] | None = None
-
-    def log_likelihood_for(self, probabilities: Float[ArrayLike, "*shape K"]) -> Float[Array, "*shape K"]:
-        """rho log l(k): the log-likelihood that fusing into the volume ``probabilities`` multiplies in."""
-        if self.steps is None:
-            return self.log_likelihood
-        return parallax_weight(probabilities, self.steps, self.parallax_scale) * self.log_likelihood
+    prior_log: Float[Array, "H W K"]
+    warped_log: Float[Array, "H W K"]
+    evidence: Float[Array, "H W K"]
+    scale: ScaleEstimate
+    scale_prior: ScaleEstimate
+    likelihood: AbstractLikelihood
+    scale_model: AbstractScaleModel
 
 
 def _check_image(image, name: str, config: FusionConfig):
@@ -107,30 +93,76 @@ def check_state(state: KeyframeState, config: FusionConfig, name: str = "state")
     return state
 
 
-def _check_calibration(calibration) -> FusionCalibration | None:
-    if calibration is not None and not isinstance(calibration, FusionCalibration):
+def _check_likelihood(calibration) -> AbstractLikelihood:
+    if not isinstance(calibration, AbstractLikelihood):
         raise ValueError(
-            f"calibration: need a fusion_jax.FusionCalibration or None, got {type(calibration).__name__}"
+            "calibration: need a fusion_jax likelihood model (fj.PaperLikelihood() or a "
+            f"fj.FusionCalibration), got {type(calibration).__name__}"
         )
     return calibration
+
+
+def _check_scale_model(scale) -> AbstractScaleModel:
+    if not isinstance(scale, AbstractScaleModel):
+        raise ValueError(
+            f"scale: need fj.FixedScale() or a fj.ScaleAdaptation, got {type(scale).__name__}"
+        )
+    return scale
+
+
+def _check_estimate(estimate, name: str) -> ScaleEstimate:
+    if not isinstance(estimate, ScaleEstimate):
+        raise ValueError(f"{name}: need a fusion_jax.ScaleEstimate, got {type(estimate).__name__}")
+    for field in ("mean", "std"):
+        check_array(getattr(estimate, field), f"{name}.{field}", shape=(), finite=True)
+    return estimate
 
 
 _normalise = jit(normalise_image)  # its own jit: see normalised_cost_volume
 
 
+def _network_distribution(prior: Prior) -> Float[Array, "H W K"]:
+    return prior.probabilities / jnp.sum(prior.probabilities, axis=-1, keepdims=True)
+
+
+def _scaled_prior_log(prior: Prior, estimate: ScaleEstimate, likelihood, scale_model, config):
+    """log q_s: the likelihood's prior factor of the network's distribution at scale exp(estimate.mean)."""
+    p = _network_distribution(prior)
+    if scale_model.adapts:  # a static property: a fixed scale skips the shift (the identity)
+        p = scale_depth_distribution(p, estimate.factor, config)
+    return likelihood.prior_log(p, config)
+
+
+def _volume(prior_log, warped_log, evidence):
+    """softmax_k(prior_log + warped_log + evidence): every factor is finite, so no ray is NaN or zero."""
+    return jax.nn.softmax(prior_log + warped_log + evidence, axis=-1)
+
+
 @jit
-def _init_keyframe(image, normalised, pose, prior, config, previous, intrinsics, calibration):
-    probabilities = prior.probabilities / jnp.sum(prior.probabilities, axis=-1, keepdims=True)
-    if calibration is not None:  # the tempered, uniform-mixed prior (see _calibration.py)
-        probabilities = calibrated_prior(probabilities, calibration, config)
-    if previous is not None:
+def _init_keyframe(image, normalised, pose, prior, config, previous, intrinsics, likelihood, scale, estimate):
+    prior_log = _scaled_prior_log(prior, estimate, likelihood, scale, config)
+    if previous is None:
+        warped_log = jnp.zeros_like(prior_log)
+    else:
         old_from_new = relative_pose(pose, previous.world_from_keyframe)
         warped = warp_distribution(previous.probabilities, intrinsics, old_from_new, config)
-        if calibration is not None:
-            probabilities = fuse_warped(probabilities, warped, calibration, config)
-        else:
-            probabilities = fuse(probabilities, warped, config)
-    return KeyframeState(image, normalised, pose, probabilities, prior, jnp.asarray(0, jnp.int32))
+        warped_log = likelihood.warped_log(warped, config)
+    evidence = jnp.zeros_like(prior_log)
+    return KeyframeState(
+        image,
+        normalised,
+        pose,
+        _volume(prior_log, warped_log, evidence),
+        prior,
+        jnp.asarray(0, jnp.int32),
+        prior_log,
+        warped_log,
+        evidence,
+        estimate,
+        estimate,
+        likelihood,
+        scale,
+    )
 
 
 def init_keyframe(
@@ -141,13 +173,19 @@ def init_keyframe(
     *,
     previous: KeyframeState | None = None,
     intrinsics: Intrinsics | None = None,
-    calibration: FusionCalibration | None = None,
+    calibration: AbstractLikelihood = PAPER_LIKELIHOOD,
+    scale: AbstractScaleModel = FIXED_SCALE,
+    scale_prior: ScaleEstimate | None = None,
 ) -> KeyframeState:
     """A new keyframe: the prior, fused with the previous keyframe's warped volume when one is given.
 
-    ``calibration``: a ``FusionCalibration`` whose prior part (temperature, uniform weight) is applied to
-    the prior's probabilities, and whose warp weight gamma to the warped volume; None (the default) keeps
-    the paper's raw prior and plain product."""
+    ``calibration``: the keyframe's likelihood model, which ``add_frame`` and ``fuse_frame`` use too:
+    ``PaperLikelihood()`` (the default: the paper's raw prior and plain products) or a fitted
+    ``FusionCalibration`` (tempered prior, warp weight gamma, calibrated frames).
+    ``scale``: ``FixedScale()`` (the default: the network's scale) or a ``ScaleAdaptation``, whose
+    estimate of the prior's scale each fused frame updates. ``scale_prior``: the belief about log s
+    before any frame; None is ``scale.handover(previous.scale)`` (the sequence's running estimate) with a
+    previous keyframe and ``scale.initial()`` without."""
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
     prior = _check_prior(prior, config)
@@ -156,52 +194,70 @@ def init_keyframe(
         if intrinsics is None:
             raise ValueError("intrinsics: needed to warp the previous keyframe's volume, got None")
         check_intrinsics(intrinsics)
-    calibration = _check_calibration(calibration)
-    return _init_keyframe(image, _normalise(image), pose, prior, config, previous, intrinsics, calibration)
+    likelihood = _check_likelihood(calibration)
+    scale = _check_scale_model(scale)
+    if scale_prior is None:
+        scale_prior = scale.initial() if previous is None else scale.handover(previous.scale)
+    estimate = _check_estimate(scale_prior, "scale_prior")
+    return _init_keyframe(
+        image, _normalise(image), pose, prior, config, previous, intrinsics, likelihood, scale, estimate
+    )
 
 
 @jit
-def _frame_cost_volume(
-    state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
-):
-    """The frame's ``masked_ssd`` (one float array between the two compilations, not two) and, with a
-    calibration (whose frame weight needs the parallax), its ``epipolar_steps`` from the same warp."""
+def _frame_cost_volume(state, keyframe_normalised, reference_normalised, pose, intrinsics, config):
+    """The frame's ``masked_ssd`` (one float array between the two compilations, not two) and, for a
+    likelihood whose frame weight needs the parallax, its ``epipolar_steps`` from the same warp."""
     reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
     images = (keyframe_normalised, reference_normalised, intrinsics, reference_from_keyframe, config)
-    if calibration is None:
+    if not state.likelihood.needs_steps:  # a static property of the model's type
         return masked_ssd(*normalised_cost_volume(*images)), None
     ssd, valid, steps = normalised_cost_volume_and_steps(*images)
     return masked_ssd(ssd, valid), steps
 
 
-def _likelihood_of_ssd(state, masked, steps, config, calibration):
-    if calibration is None:
-        # Renormalisation per ray makes the likelihood's own normalisation redundant: fuse the logits.
-        valid = masked < jnp.inf
-        return FrameLikelihood(photometric_logits(jnp.where(valid, masked, 0.0), valid, config))
-    log_l = calibrated_log_likelihood_of_masked(masked, state.frames_fused, calibration, config)
-    return FrameLikelihood(log_l, steps, calibration.parallax_scale)
+def _likelihood_of_ssd(state, masked, steps, config):
+    return state.likelihood.frame(masked, steps, state.frames_fused, config)
 
 
-def _one_more_frame(state, probabilities):
-    """``state`` with the volume after fusing one more frame, and that frame counted."""
-    return eqx.tree_at(
-        lambda s: (s.probabilities, s.frames_fused), state, (probabilities, state.frames_fused + 1)
-    )
+def _no_information_for_nan(log_l: Float[Array, "*shape K"]) -> Float[Array, "*shape K"]:
+    """A NaN bin (a NaN pose or image under a transformation, where the eager checks cannot run) gets the
+    ray's log-mean likelihood over its other bins, as an invalid bin of the cost volume does: it is
+    neither favoured nor ruled out, and the ray's other bins keep their evidence. A ray with no finite
+    bin gets 0 (no information). Infinities are clipped, so the sum stays finite."""
+    nan = jnp.isnan(log_l)
+    x = jnp.clip(jnp.where(nan, -1e30, log_l), -1e30, 1e30)
+    count = jnp.sum(jnp.where(nan, 0.0, 1.0), axis=-1, keepdims=True)
+    m = jax.lax.stop_gradient(jnp.max(x, axis=-1, keepdims=True))
+    total = jnp.sum(jnp.where(nan, 0.0, jnp.exp(x - m)), axis=-1, keepdims=True)
+    log_mean = m + jnp.log(jnp.maximum(total, 1e-30)) - jnp.log(jnp.maximum(count, 1.0))
+    return jnp.where(count > 0, jnp.where(nan, log_mean, x), 0.0)
 
 
 def _fused(state, likelihood, config):
+    """``state`` after multiplying in one frame's evidence: the evidence grows, the scale estimate (if it
+    adapts) is redone on all of it, and the volume is rebuilt from its factors."""
     if not isinstance(likelihood, FrameLikelihood):  # a plain log-likelihood volume
         likelihood = FrameLikelihood(likelihood)
-    log_likelihood = likelihood.log_likelihood_for(state.probabilities)
-    return _one_more_frame(state, fuse_log_likelihood(state.probabilities, log_likelihood, config))
+    log_l = _no_information_for_nan(likelihood.log_likelihood_for(state.probabilities))
+    evidence = state.evidence + log_l
+    evidence = evidence - jax.lax.stop_gradient(jnp.max(evidence, axis=-1, keepdims=True))
+    scale, prior_log = state.scale, state.prior_log
+    if state.scale_model.adapts:
+        scale = state.scale_model.estimate(
+            _network_distribution(state.prior), evidence, state.scale_prior, state.likelihood, config
+        )
+        prior_log = _scaled_prior_log(state.prior, scale, state.likelihood, state.scale_model, config)
+    return eqx.tree_at(
+        lambda s: (s.probabilities, s.frames_fused, s.evidence, s.scale, s.prior_log),
+        state,
+        (_volume(prior_log, state.warped_log, evidence), state.frames_fused + 1, evidence, scale, prior_log),
+    )
 
 
 @jit
-def _fuse_ssd(state, masked, steps, config, calibration):
-    if calibration is not None:
-        return _fused(state, _likelihood_of_ssd(state, masked, steps, config, calibration), config)
-    return _one_more_frame(state, fuse_masked_ssd(state.probabilities, masked, config))
+def _fuse_ssd(state, masked, steps, config):
+    return _fused(state, _likelihood_of_ssd(state, masked, steps, config), config)
 
 
 # Each frame is two compilations, not one: the cost volume, then what it becomes. Compiled together,
@@ -209,44 +265,34 @@ def _fuse_ssd(state, masked, steps, config, calibration):
 # (measured at 256x192x64, with and without a calibration).
 
 
-def _add_frame(state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration):
+def _add_frame(state, keyframe_normalised, reference_normalised, pose, intrinsics, config):
     masked, steps = _frame_cost_volume(
-        state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
+        state, keyframe_normalised, reference_normalised, pose, intrinsics, config
     )
-    return _fuse_ssd(state, masked, steps, config, calibration)
+    return _fuse_ssd(state, masked, steps, config)
 
 
 _likelihood_of_ssd_jit = jit(_likelihood_of_ssd)
 
 
-def _frame_log_likelihood(
-    state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
-):
+def _frame_log_likelihood(state, keyframe_normalised, reference_normalised, pose, intrinsics, config):
     masked, steps = _frame_cost_volume(
-        state, keyframe_normalised, reference_normalised, pose, intrinsics, config, calibration
+        state, keyframe_normalised, reference_normalised, pose, intrinsics, config
     )
-    return _likelihood_of_ssd_jit(state, masked, steps, config, calibration)
+    return _likelihood_of_ssd_jit(state, masked, steps, config)
 
 
 _fuse_frame = jit(_fused)
 
 
-def _checked_frame(state, image, world_from_camera, intrinsics, config, calibration):
+def _checked_frame(state, image, world_from_camera, intrinsics, config):
     """The checked arguments of a frame against a keyframe, in the order of the compiled functions:
-    (state, keyframe normalised, frame normalised, SE3 pose, intrinsics, config, calibration)."""
+    (state, keyframe normalised, frame normalised, SE3 pose, intrinsics, config)."""
     check_state(state, config)
     check_intrinsics(intrinsics)
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
-    return (
-        state,
-        state.normalised,
-        _normalise(image),
-        pose,
-        intrinsics,
-        config,
-        _check_calibration(calibration),
-    )
+    return (state, state.normalised, _normalise(image), pose, intrinsics, config)
 
 
 def add_frame(
@@ -255,18 +301,17 @@ def add_frame(
     world_from_camera,
     intrinsics: Intrinsics,
     config: FusionConfig,
-    *,
-    calibration: FusionCalibration | None = None,
 ) -> KeyframeState:
     """Fuse one reference frame's photometric likelihood into the keyframe volume.
 
-    ``calibration``: a ``FusionCalibration`` whose photometric part (temperature, outlier weight, frame
-    weight w (n + 1)^-beta for the keyframe's n-th frame, parallax weight rho per ray) replaces
-    softmax(-SSD / T); None (the default) is the paper's likelihood with ``config.photometric_temperature``.
+    The frame's evidence is the keyframe's likelihood model's (``init_keyframe``'s ``calibration``):
+    softmax(-SSD / T) for ``PaperLikelihood``, or a ``FusionCalibration``'s tempered, outlier-robust
+    w (n + 1)^-beta weighted term with the parallax weight rho per ray. With a ``ScaleAdaptation`` the
+    prior's scale is estimated again from all the evidence so far and the volume rebuilt at it.
 
-    The same as ``fuse_frame(state, frame_log_likelihood(state, ...), config)`` (to float rounding without
-    a calibration: ``fuse_photometric``), in fewer passes."""
-    return _add_frame(*_checked_frame(state, image, world_from_camera, intrinsics, config, calibration))
+    The same as ``fuse_frame(state, frame_log_likelihood(state, ...), config)``, in one compilation
+    fewer."""
+    return _add_frame(*_checked_frame(state, image, world_from_camera, intrinsics, config))
 
 
 def frame_log_likelihood(
@@ -275,21 +320,17 @@ def frame_log_likelihood(
     world_from_camera,
     intrinsics: Intrinsics,
     config: FusionConfig,
-    *,
-    calibration: FusionCalibration | None = None,
 ) -> FrameLikelihood:
     """The reference frame's photometric evidence, a ``FrameLikelihood``, that ``add_frame`` fuses.
 
     Its log l(k) is, up to a per-ray constant (fusion renormalises each ray), -SSD_k / T with the
-    neutral value for invalid bins, or with ``calibration`` the weighted mixture
+    neutral value for invalid bins, or with a ``FusionCalibration`` the weighted mixture
     w_n log((1 - eps) softmax(-SSD / T) + eps / K), with the parallax per bin for the weight rho that
-    ``fuse_frame`` applies. It depends on the state only through the keyframe's image and pose and, with a
-    calibration, the count n of frames it has fused: volumes of one keyframe that fused the same frames
-    (the ablations of ``python -m eval``) can share it, one cost volume per frame instead of one per
-    volume."""
-    return _frame_log_likelihood(
-        *_checked_frame(state, image, world_from_camera, intrinsics, config, calibration)
-    )
+    ``fuse_frame`` applies. It depends on the state only through the keyframe's image, pose and
+    likelihood model and the count n of frames it has fused: volumes of one keyframe that fused the same
+    frames (the ablations of ``python -m eval``) can share it, one cost volume per frame instead of one
+    per volume."""
+    return _frame_log_likelihood(*_checked_frame(state, image, world_from_camera, intrinsics, config))
 
 
 def fuse_frame(
@@ -298,7 +339,8 @@ def fuse_frame(
     """p(k) proportional to p(k) l(k)^rho per ray, and one more frame counted: ``add_frame``'s second half.
 
     ``likelihood`` is a ``FrameLikelihood`` (rho from its parallax and this state's volume) or a plain
-    log l(k) volume (rho = 1)."""
+    log l(k) volume (rho = 1). The evidence is added to the state's, and the volume rebuilt from its
+    factors (with the scale estimated again, for a ``ScaleAdaptation``)."""
     check_state(state, config)
     shape = (config.height, config.width, config.num_bins)
     if isinstance(likelihood, FrameLikelihood):
@@ -308,6 +350,20 @@ def fuse_frame(
     else:
         likelihood = check_array(likelihood, "likelihood", shape=shape)
     return _fuse_frame(state, likelihood, config)
+
+
+@jit
+def _prior_volume(state):
+    return jax.nn.softmax(state.prior_log, axis=-1)
+
+
+def prior_volume(state: KeyframeState) -> Float[Array, "H W K"]:
+    """The keyframe's prior alone, at its current scale estimate: softmax(``state.prior_log``). With a
+    ``ScaleAdaptation`` this is the scale-adapted network prior (what the frames taught the prior's
+    scale, without their depth evidence); with ``FixedScale`` the network's (calibrated) prior."""
+    if not isinstance(state, KeyframeState):
+        raise ValueError(f"state: need a fusion_jax.KeyframeState, got {type(state).__name__}")
+    return _prior_volume(state)
 
 
 @jit
@@ -330,8 +386,7 @@ def inlier_fraction(
     A pixel is an inlier when its current (argmax) depth projects inside the frame, in front of the
     camera, with 3x3 SSD of normalised intensities below ``config.inlier_ssd``.
     """
-    *checked, _ = _checked_frame(state, image, world_from_camera, intrinsics, config, None)
-    return _inlier_fraction(*checked)
+    return _inlier_fraction(*_checked_frame(state, image, world_from_camera, intrinsics, config))
 
 
 def needs_new_keyframe(fraction, config: FusionConfig) -> bool:
@@ -340,7 +395,9 @@ def needs_new_keyframe(fraction, config: FusionConfig) -> bool:
 
 
 __all__ = [
+    "FrameLikelihood",
     "KeyframeState",
+    "prior_volume",
     "add_frame",
     "inlier_fraction",
     "init_keyframe",

@@ -192,7 +192,7 @@ def reconstruct(
                     )
                     index = i
                     continue
-            state = add_frame(state, image, poses[i], intrinsics, config, calibration=calibration)
+            state = add_frame(state, image, poses[i], intrinsics, config)
         if int(state.frames_fused) >= 1:
             finish(pool)
         while pending:

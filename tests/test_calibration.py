@@ -26,7 +26,7 @@ def test_paper_calibration_matches_the_default_mapper():
     b = fj.init_keyframe(image, np.eye(4), prior, CONFIG, calibration=paper)
     for _ in range(2):
         a = fj.add_frame(a, reference, pose, k, CONFIG)
-        b = fj.add_frame(b, reference, pose, k, CONFIG, calibration=paper)
+        b = fj.add_frame(b, reference, pose, k, CONFIG)
     np.testing.assert_allclose(np.asarray(a.probabilities), np.asarray(b.probabilities), atol=1e-5)
     # The next keyframe, fused with the warped volume: the same with gamma = 1; gamma = 0 ignores it.
     a2 = fj.init_keyframe(reference, pose, prior, CONFIG, previous=a, intrinsics=k)
@@ -40,7 +40,7 @@ def test_paper_calibration_matches_the_default_mapper():
     c = fj.init_keyframe(image, np.eye(4), prior, CONFIG, calibration=hot)
     assert float(jnp.mean(fj.entropy(c.probabilities))) > float(jnp.mean(fj.entropy(a.probabilities))) - 1e-3
     assert float(jnp.min(c.probabilities)) >= 0.1 / 16 - 1e-7  # the uniform mixture is a floor
-    assert int(fj.add_frame(c, reference, pose, k, CONFIG, calibration=hot).frames_fused) == 1
+    assert int(fj.add_frame(c, reference, pose, k, CONFIG).frames_fused) == 1
 
 
 def test_calibration_values_round_trip_and_are_checked():
@@ -196,7 +196,7 @@ def test_epipolar_steps_hand_computed():
     prior = fj.Prior(jax.nn.softmax(logits), fj.uniform_prior(CONFIG).normals, jnp.zeros((24, 32)))
     cal = fj.FusionCalibration(parallax_scale=1.0)
     state = fj.init_keyframe(image, np.eye(4), prior, CONFIG, calibration=cal)
-    rotated = fj.add_frame(state, jnp.roll(image, 2, axis=1), turn.inverse(), k, CONFIG, calibration=cal)
+    rotated = fj.add_frame(state, jnp.roll(image, 2, axis=1), turn.inverse(), k, CONFIG)
     np.testing.assert_allclose(np.asarray(rotated.probabilities), np.asarray(state.probabilities), atol=1e-5)
-    moved = fj.add_frame(state, jnp.roll(image, 2, axis=1), shift.inverse(), k, CONFIG, calibration=cal)
+    moved = fj.add_frame(state, jnp.roll(image, 2, axis=1), shift.inverse(), k, CONFIG)
     assert float(jnp.max(jnp.abs(moved.probabilities - state.probabilities))) > 1e-2

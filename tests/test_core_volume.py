@@ -179,18 +179,16 @@ def test_add_frame_is_frame_log_likelihood_then_fuse_frame(calibrated):
             photometric_temperature=1.5, frame_weight=0.8, frame_discount=1.0, parallax_scale=0.7
         )
         if calibrated
-        else None
+        else fj.PaperLikelihood()
     )
     prior = fj.Prior(random_volume(2, (24, 32, 64), 5.0), jnp.zeros((24, 32, 3)), jnp.zeros((24, 32)))
     state = fj.init_keyframe(img, np.eye(4), prior, cfg, calibration=cal)
     pose = look_pose([0.05, 0, 0])
     for _ in range(2):  # the second frame has n = 1: the calibrated weight w (n + 1)^-beta changes
-        want = fj.add_frame(state, ref, pose, k, cfg, calibration=cal)
-        log_l = fj.frame_log_likelihood(state, ref, pose, k, cfg, calibration=cal)
+        want = fj.add_frame(state, ref, pose, k, cfg)
+        log_l = fj.frame_log_likelihood(state, ref, pose, k, cfg)
         got = fj.fuse_frame(state, log_l, cfg)
-        # Without a calibration add_frame takes the one-pass product (fuse_photometric): float rounding.
-        rtol = 1e-6 if calibrated else 1e-5
-        np.testing.assert_allclose(got.probabilities, want.probabilities, rtol=rtol, atol=1e-9)
+        np.testing.assert_allclose(got.probabilities, want.probabilities, rtol=1e-5, atol=1e-9)
         assert int(got.frames_fused) == int(want.frames_fused) == int(state.frames_fused) + 1
         assert_valid_volume(got.probabilities)
         state = got
@@ -202,7 +200,8 @@ def test_add_frame_is_frame_log_likelihood_then_fuse_frame(calibrated):
     # A plain log-likelihood volume is fused as it is (rho = 1).
     plain = fj.fuse_frame(state, log_l.log_likelihood, cfg).probabilities
     want = fj.fuse_log_likelihood(state.probabilities, log_l.log_likelihood, cfg)
-    np.testing.assert_allclose(plain, want, rtol=1e-6, atol=1e-9)
+    # The state rebuilds its volume from the prior and the summed evidence: the same to float rounding.
+    np.testing.assert_allclose(plain, want, rtol=2e-5, atol=1e-9)
 
 
 @pytest.mark.parametrize("shape", [(), (3,), (2, 5)])

@@ -56,10 +56,10 @@ def boundary_offset(network: PriorNetwork, frames) -> tuple[float, float]:
 
 
 def tune_lambda(
-    network: PriorNetwork, frames, config: fj.FusionConfig, calibration: fj.FusionCalibration | None = None
+    network: PriorNetwork, frames, config: fj.FusionConfig, calibration: fj.AbstractLikelihood
 ) -> dict[float, float]:
     """Mean L1-rel of the fused normals-regularised depth for each lambda (0: no regulariser), on volumes
-    fused with ``calibration`` (the likelihood model ``make eval`` uses; None: the paper's)."""
+    fused with ``calibration`` (the likelihood model ``make eval`` uses)."""
     from eval.metrics import depth_metrics
 
     scores: dict[float, list[float]] = {lam: [] for lam in LAMBDA_GRID}
@@ -68,9 +68,7 @@ def tune_lambda(
         prior = network.predict(kf.image, kf.intrinsics)
         state = fj.init_keyframe(kf.image, kf.world_from_camera, prior, config, calibration=calibration)
         for f in frames[start + 1 : start + 6]:
-            state = fj.add_frame(
-                state, f.image, f.world_from_camera, kf.intrinsics, config, calibration=calibration
-            )
+            state = fj.add_frame(state, f.image, f.world_from_camera, kf.intrinsics, config)
         for lam in LAMBDA_GRID:
             # lambda is an array leaf of the regulariser: the whole grid runs one compiled extraction.
             if lam > 0:
@@ -116,7 +114,7 @@ def main(argv=None) -> int:
     network = PriorNetwork(dataclasses.replace(ckpt, metadata=meta))
     # On the volumes `make eval` fuses: with the fitted likelihood calibration when the checkpoint has one
     # (run train.calibrate_fusion first, then this again), else the paper's model.
-    calibration = network.fusion_calibration
+    calibration = network.likelihood
     scores = tune_lambda(network, tuning_frames, config, calibration)
     best = min(scores, key=scores.get)
     meta["lambda_normal"] = best
@@ -125,7 +123,11 @@ def main(argv=None) -> int:
         "boundary_frames": len(train_frames),
         "lambda_grid_l1_rel": {str(k): v for k, v in scores.items()},
         "tuning_scene": f"synthetic seed {TUNING_SEED}, {len(tuning_frames)} frames",
-        "volumes": "fused with the fitted calibration" if calibration else "fused with the paper's model",
+        "volumes": (
+            "fused with the fitted calibration"
+            if network.fusion_calibration
+            else "fused with the paper's model"
+        ),
     }
     out = save_checkpoint(args.out or args.checkpoint, jax.tree.map(np.asarray, ckpt.variables), meta)
     print(

@@ -148,7 +148,7 @@ def warp_samples(frames, start, previous, following, network, config, cal, pixel
         old.image, old.world_from_camera, network.predict(old.image, old.intrinsics), config, calibration=cal
     )
     for f in frames[previous + 1 : previous + 1 + following]:
-        state = fj.add_frame(state, f.image, f.world_from_camera, old.intrinsics, config, calibration=cal)
+        state = fj.add_frame(state, f.image, f.world_from_camera, old.intrinsics, config)
     kf = frames[start]
     warped = _warp(state.probabilities, old.world_from_camera, kf.world_from_camera, kf.intrinsics, config)
     s = keyframe_samples(
@@ -364,9 +364,7 @@ def mapper_l1(frames, start, following, prior, config, cal, lambda_normal):
     }
     for f in frames[start + 1 : start + 1 + following]:
         for name in ("photometric", "fused"):
-            states[name] = fj.add_frame(
-                states[name], f.image, f.world_from_camera, kf.intrinsics, config, calibration=cal
-            )
+            states[name] = fj.add_frame(states[name], f.image, f.world_from_camera, kf.intrinsics, config)
     out = {}
     for name, st in states.items():
         init = "expected" if name == "photometric" else "argmax"
@@ -392,7 +390,7 @@ def regulariser_study(frames, start, following, prior, config, cal) -> dict[str,
     kf = frames[start]
     state = fj.init_keyframe(kf.image, kf.world_from_camera, prior, config, calibration=cal)
     for f in frames[start + 1 : start + 1 + following]:
-        state = fj.add_frame(state, f.image, f.world_from_camera, kf.intrinsics, config, calibration=cal)
+        state = fj.add_frame(state, f.image, f.world_from_camera, kf.intrinsics, config)
     normals, ok = normals_from_depth(kf.depth, kf.intrinsics)
     gt_normals = np.where(ok[..., None], normals, np.asarray(prior.normals))  # network's where GT has none
     gt_prior = fj.Prior(prior.probabilities, gt_normals.astype(np.float32), boundaries_from_depth(kf.depth))

@@ -14,7 +14,9 @@ from .._bins import scale_depth_distribution
 from .._calibration import FusionCalibration
 from .._camera import Intrinsics
 from .._config import FusionConfig
+from .._likelihood import AbstractLikelihood, PaperLikelihood
 from .._prior import Prior, constant_prior
+from .._scale import AbstractScaleModel, FixedScale, ScaleAdaptation
 from ._checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from ._model import DepthPriorNet
 
@@ -89,6 +91,23 @@ class PriorNetwork:
             return None
         # The fit's records stored beside the values.
         return FusionCalibration.from_dict({k: v for k, v in stored.items() if k not in _FIT_RECORDS})
+
+    @property
+    def likelihood(self) -> AbstractLikelihood:
+        """The likelihood model for this network's volumes: its fitted ``fusion_calibration``, or
+        ``PaperLikelihood()`` for a checkpoint without one."""
+        fitted = self.fusion_calibration
+        return PaperLikelihood() if fitted is None else fitted
+
+    @property
+    def scale_model(self) -> AbstractScaleModel:
+        """The scale model of this network's prior: the ``ScaleAdaptation`` that
+        ``python -m train.calibrate_scale`` fitted and stored (``scale_adaptation`` in the metadata), or
+        ``FixedScale()`` for a checkpoint without one. ValueError on an unknown or out-of-range value."""
+        stored = self.metadata.get("scale_adaptation")
+        if stored is None:
+            return FixedScale()
+        return ScaleAdaptation.from_dict({k: v for k, v in stored.items() if k not in _FIT_RECORDS})
 
     @property
     def canonical_focal(self) -> float | None:

@@ -1,0 +1,270 @@
+"""The prior's metric scale, estimated from the evidence a keyframe has fused (empirical Bayes).
+
+A single image fixes depth only up to scale, and a network trained on other scenes and cameras gets the
+scale of a new one wrong by tens of percent (on TUM fr1 the expected depth is 1.4-1.6x too far, on an
+unseen HoloLens scene 1.4x too near), while the photometric evidence is metric, because the poses are.
+So the keyframe's prior is the network's distribution for depth s d,
+
+    q_s(k) = prior_log( scale_depth_distribution(p_net, s) )(k)       (a shift by log s in log-depth)
+
+and t = log s gets a Gaussian prior N(m, sigma^2) (for the first keyframe m = 0, sigma = ``prior_std``;
+for the next ones the running estimate of the sequence, below) and the marginal likelihood of the frames'
+evidence L(k) = exp(E(k)), E the sum of the fused frames' weighted log-likelihoods of each ray r:
+
+    J(t) = (eta / N) sum_r log sum_k q_t(k) L_r(k)  -  (t - m)^2 / (2 sigma^2)
+
+The N rays of a keyframe are far from independent (neighbouring patches share pixels, and a pose error
+moves all of them), so their mean is weighted by eta, the effective number of independent rays
+(``evidence_weight``, fitted on non-TUM data with ``python -m train.calibrate_scale``). A ray whose frames
+cannot tell its bins apart (no parallax: E constant along the ray) adds a constant to J, so with no
+parallax anywhere the estimate is its prior.
+
+``estimate_prior_scale`` integrates exp(J) on a fixed budget: a grid of ``grid_size`` points over
+m +- 4 sigma (at most +- log 4), then ``levels - 1`` finer grids, each centred on the best point of the
+last and spanning 4 of its posterior standard deviations (at least one of its spacings); the posterior
+on the last grid gives the mean and standard deviation of t (the grid spacing's quadrature variance
+added). A grid and not Newton: J is not smooth at the scale of a bin (the shifted prior is split
+linearly between two bins, so J ripples with period one bin width), and a quadrature averages over the
+ripples where a Newton step would stop in one. The grids' positions
+carry no gradient; the weights do, so the mean is differentiable in the prior, the evidence and eta.
+
+Between keyframes the scene and the camera keep their scale: the next keyframe's prior is the last
+posterior, widened by ``drift_std`` (a random walk of log s: a Kalman filter over the sequence).
+"""
+
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+from ._bins import scale_depth_distribution
+from ._config import FusionConfig
+from ._likelihood import PAPER_LIKELIHOOD, AbstractLikelihood
+
+
+class ScaleEstimate(eqx.Module):
+    """A Gaussian belief about t = log s, the prior's scale: ``mean`` and ``std`` (nats of log-depth).
+
+    ``factor`` = exp(mean) is the scale the volume uses: depth = factor x the network's depth, so
+    where the poses are not metric, 1 / factor is the estimate of metres per pose unit."""
+
+    mean: Float[Array, ""]
+    std: Float[Array, ""]
+
+    def __init__(self, mean=0.0, std=0.0):
+        self.mean = jnp.asarray(mean, jnp.float32)
+        self.std = jnp.asarray(std, jnp.float32)
+
+    @property
+    def factor(self) -> Float[Array, ""]:
+        return jnp.exp(self.mean)
+
+
+def _rays(x: Float[Array, "*shape K"], stride: int) -> Float[Array, "N K"]:
+    """Every ``stride``-th ray in each image direction of an (H, W, K) volume; every stride^2-th of any
+    other (..., K) array."""
+    if x.ndim == 3:
+        return x[::stride, ::stride].reshape(-1, x.shape[-1])
+    return x.reshape(-1, x.shape[-1])[:: stride * stride]
+
+
+def scale_log_posterior(
+    log_scales: Float[ArrayLike, " G"],
+    probabilities: Float[ArrayLike, "*shape K"],
+    evidence: Float[ArrayLike, "*shape K"],
+    prior: ScaleEstimate,
+    config: FusionConfig,
+    *,
+    likelihood: AbstractLikelihood = PAPER_LIKELIHOOD,
+    evidence_weight: Float[ArrayLike, ""] | float = 100.0,
+) -> Float[Array, " G"]:
+    """J(t) of the module docstring at each t in ``log_scales``, up to a constant (all rays used)."""
+    p = jnp.asarray(probabilities).reshape(-1, jnp.shape(probabilities)[-1])
+    e = jnp.asarray(evidence).reshape(p.shape)
+    return _log_posterior(jnp.asarray(log_scales), p, e, prior, likelihood, evidence_weight, config)
+
+
+def _log_posterior(ts, p, e, prior, likelihood, weight, config):
+    # The evidence's own per-ray constant does not depend on t: remove it for a safe logsumexp.
+    e = e - jax.lax.stop_gradient(jnp.max(e, axis=-1, keepdims=True))
+    sigma = jnp.maximum(prior.std, 1e-6)
+
+    def one(t):
+        log_q = likelihood.prior_log(scale_depth_distribution(p, jnp.exp(t), config), config)
+        data = jnp.mean(jax.scipy.special.logsumexp(log_q + e, axis=-1))
+        return weight * data - 0.5 * jnp.square((t - prior.mean) / sigma)
+
+    return jax.lax.map(one, ts)
+
+
+def _moments(ts, log_post):
+    w = jax.nn.softmax(log_post)
+    mean = jnp.sum(w * ts)
+    return mean, jnp.sum(w * jnp.square(ts - mean))
+
+
+def estimate_prior_scale(
+    probabilities: Float[ArrayLike, "*shape K"],
+    evidence: Float[ArrayLike, "*shape K"],
+    prior: ScaleEstimate,
+    config: FusionConfig,
+    *,
+    likelihood: AbstractLikelihood = PAPER_LIKELIHOOD,
+    evidence_weight: Float[ArrayLike, ""] | float = 100.0,
+    grid_size: int = 11,
+    levels: int = 3,
+    ray_stride: int = 6,
+) -> ScaleEstimate:
+    """The posterior mean and std of t = log s (module docstring) for one keyframe.
+
+    probabilities: the network's distribution p_net (..., K), before its scale; evidence: E(k), the sum
+    of the frames' weighted log-likelihoods (any per-ray constant); prior: N(m, sigma^2) on t;
+    likelihood: the model whose ``prior_log`` turns p_net into q; ``ray_stride``: every stride-th ray
+    in each direction of an (H, W, K) volume enters the mean (the estimate is a mean over thousands of
+    correlated rays: a 6x6 subsample, 1344 rays at 256x192, changes it little and costs 1/36). The grid
+    is evaluated point by point (``lax.map``): a (grid, rays, K) batch falls out of the CPU's caches
+    and ran 2-4x slower on the 2-core machine. Pure: jit, vmap and grad work."""
+    p = _rays(jnp.asarray(probabilities, jnp.float32), ray_stride)
+    e = _rays(jnp.asarray(evidence, jnp.float32), ray_stride)
+    m, sigma = prior.mean, jnp.maximum(prior.std, 1e-6)
+    delta = (jnp.log(config.max_depth) - jnp.log(config.min_depth)) / config.num_bins
+    half = jax.lax.stop_gradient(jnp.clip(4.0 * sigma, delta, jnp.log(4.0)))
+    unit = jnp.linspace(-1.0, 1.0, grid_size)
+
+    def log_post(ts):
+        return _log_posterior(ts, p, e, prior, likelihood, evidence_weight, config)
+
+    # Each grid is centred on the best point of the last and spans 4 of its posterior standard
+    # deviations (at least one of its spacings): the spacing shrinks 5x or more per level.
+    ts = jax.lax.stop_gradient(m) + half * unit
+    for _ in range(levels - 1):
+        j = log_post(ts)
+        _, var = _moments(ts, j)
+        spacing = ts[1] - ts[0]
+        centre = ts[jnp.argmax(j)]
+        half = jax.lax.stop_gradient(jnp.clip(4.0 * jnp.sqrt(var), spacing, half))
+        ts = jax.lax.stop_gradient(centre + half * unit)
+    mean, var = _moments(ts, log_post(ts))
+    # The grid resolves t only to its spacing: its quadrature variance keeps the std honest.
+    spacing = ts[1] - ts[0]
+    return ScaleEstimate(mean, jnp.sqrt(var + jnp.square(spacing) / 12.0))
+
+
+class AbstractScaleModel(eqx.Module):
+    """How a keyframe's prior gets its scale: ``initial`` (the first keyframe's belief), ``handover`` (the
+    next keyframe's belief from this one's posterior) and ``estimate`` (the posterior after evidence)."""
+
+    @abc.abstractmethod
+    def initial(self) -> ScaleEstimate: ...
+
+    @abc.abstractmethod
+    def handover(self, estimate: ScaleEstimate) -> ScaleEstimate: ...
+
+    @abc.abstractmethod
+    def estimate(
+        self,
+        probabilities: Float[Array, "*shape K"],
+        evidence: Float[Array, "*shape K"],
+        prior: ScaleEstimate,
+        likelihood: AbstractLikelihood,
+        config: FusionConfig,
+    ) -> ScaleEstimate: ...
+
+    @property
+    def adapts(self) -> bool:
+        """False when the scale is fixed: the mapper then never rebuilds the prior."""
+        return True
+
+
+class FixedScale(AbstractScaleModel):
+    """The paper's prior: the network's scale as it is (s = 1, no estimate)."""
+
+    def initial(self):
+        return ScaleEstimate(0.0, 0.0)
+
+    def handover(self, estimate):
+        return estimate
+
+    def estimate(self, probabilities, evidence, prior, likelihood, config):
+        return prior
+
+    @property
+    def adapts(self) -> bool:
+        return False
+
+
+class ScaleAdaptation(AbstractScaleModel):
+    """The scale-adaptive prior (module docstring). ``prior_std``: sigma of the first keyframe's t;
+    ``drift_std``: how much t may change between keyframes; ``evidence_weight``: eta. Float leaves (a
+    sweep or a fit never recompiles); ``grid_size``, ``levels`` and ``ray_stride`` are static."""
+
+    prior_std: Float[Array, ""]
+    drift_std: Float[Array, ""]
+    evidence_weight: Float[Array, ""]
+    grid_size: int = eqx.field(static=True)
+    levels: int = eqx.field(static=True)
+    ray_stride: int = eqx.field(static=True)
+
+    def __init__(
+        self, prior_std=0.3, drift_std=0.05, evidence_weight=100.0, grid_size=11, levels=3, ray_stride=6
+    ):
+        self.prior_std = jnp.asarray(prior_std, jnp.float32)
+        self.drift_std = jnp.asarray(drift_std, jnp.float32)
+        self.evidence_weight = jnp.asarray(evidence_weight, jnp.float32)
+        self.grid_size = int(grid_size)
+        self.levels = int(levels)
+        self.ray_stride = int(ray_stride)
+
+    def initial(self):
+        return ScaleEstimate(0.0, self.prior_std)
+
+    def handover(self, estimate):
+        return ScaleEstimate(estimate.mean, jnp.sqrt(jnp.square(estimate.std) + jnp.square(self.drift_std)))
+
+    def estimate(self, probabilities, evidence, prior, likelihood, config):
+        return estimate_prior_scale(
+            probabilities,
+            evidence,
+            prior,
+            config,
+            likelihood=likelihood,
+            evidence_weight=self.evidence_weight,
+            grid_size=self.grid_size,
+            levels=self.levels,
+            ray_stride=self.ray_stride,
+        )
+
+    def to_dict(self) -> dict[str, float]:
+        return {
+            "prior_std": float(self.prior_std),
+            "drift_std": float(self.drift_std),
+            "evidence_weight": float(self.evidence_weight),
+        }
+
+    @classmethod
+    def from_dict(cls, values: dict) -> ScaleAdaptation:
+        """The inverse of ``to_dict`` (a checkpoint's metadata); ValueError on an unknown or bad value."""
+        known = {"prior_std", "drift_std", "evidence_weight"}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown scale-adaptation fields: {', '.join(sorted(unknown))}")
+        for k, v in values.items():
+            if not float(v) > 0:
+                raise ValueError(f"scale adaptation {k} must be > 0, got {v}")
+        return cls(**{k: float(v) for k, v in values.items()})
+
+
+FIXED_SCALE = FixedScale()  # the mapper's default
+
+__all__ = [
+    "AbstractScaleModel",
+    "FixedScale",
+    "ScaleAdaptation",
+    "ScaleEstimate",
+    "estimate_prior_scale",
+    "scale_log_posterior",
+]
