@@ -1,13 +1,16 @@
 """`make bench`: timings of the jit-compiled core at 256x192x64 on this machine, against an OpenCV baseline.
 
-Medians of several runs after a warm-up (compilation excluded). Writes results/bench.json.
+Medians of several runs after a warm-up (compilation excluded). Writes results/bench.json, with its
+provenance (``eval.provenance``) and, for the ratios with a target (``TARGETS``), whether it was met.
 
 1. photometric update for one frame: cost volume + per-ray probability + fusion (fusion_jax)
 2. the baseline a user would write instead: an OpenCV plane sweep, cv2.remap per depth plane +
    cv2.boxFilter for the 3x3 SSD, on the same images and poses (cost volume only)
 3. depth extraction with the chosen solver (``StencilNewton``, an optimistix quasi-Newton solver with
-   multigrid-preconditioned CG) to its tolerance, its cost, and how far it is from a 100x tighter solve;
-   optimistix L-BFGS on the same volume for comparison
+   multigrid-preconditioned CG) to its tolerance, its cost, and how much a solve continued from its
+   result (100x tighter tolerance, no momentum) still changes; optimistix L-BFGS on the same volume for
+   comparison. Every solve records its steps, whether it converged and why it stopped (``_stop``:
+   converged, step cap, divergence, line search; ``fj.stop_reason``)
 4. the paper's 100-step gradient descent on the same volume, and its cost; both again at the calibrated
    settings ``make eval`` uses with the network (its lambda_normal, volumes fused with its likelihood
    calibration), and an OpenCV homography sweep (cv2.warpPerspective per plane) as a second baseline
@@ -24,6 +27,7 @@ import time
 from pathlib import Path
 
 import cv2
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,7 +35,19 @@ import numpy as np
 import fusion_jax as fj
 from fusion_jax.data import DEFAULT_EVAL_SEED, load_tum, write_synthetic_sequence
 
-from .cli import machine_record
+from .provenance import provenance
+
+# The ratios the benchmark has a target for: key -> the largest value that meets it.
+TARGETS = {"photometric_vs_homography_sweep": 0.25, "extraction_calibrated_vs_gd100": 0.2}
+
+
+def target_verdicts(r: dict) -> dict[str, dict]:
+    """For each ``TARGETS`` key ``r`` has: the target, the value and whether the value met it."""
+    return {
+        key: {"max": limit, "value": r[key], "met": bool(r[key] <= limit)}
+        for key, limit in TARGETS.items()
+        if key in r
+    }
 
 
 def median_ms(fn, repeats: int) -> float:
@@ -165,8 +181,7 @@ def main(argv=None) -> int:
             prior_name = f"{'shipped ' if args.checkpoint is None else ''}network ({source.name})"
     state = fj.init_keyframe(kf.image, kf.pose, prior, config)
     r = {
-        "command": shlex.join(["python", "-m", "eval.bench", *(sys.argv[1:] if argv is None else argv)]),
-        **machine_record(),
+        **provenance(shlex.join(["python", "-m", "eval.bench", *(sys.argv[1:] if argv is None else argv)])),
         "resolution": f"{config.width}x{config.height}x{config.num_bins}",
         "prior": prior_name,
     }
@@ -196,15 +211,37 @@ def main(argv=None) -> int:
         regulariser = fj.NormalRegulariser.from_prior(st.prior, weight=weight)
         return fj.extract_depth(st.probabilities, k, config, regulariser=regulariser, solver=solver)
 
-    def measure(key, solver, st=state, weight=fj.NormalRegulariser.paper_weight, converged=False):
-        """Record ``key``_ms (median), _cost and _steps (and _converged) of one extraction; return it."""
+    def measure(key, solver, st=state, weight=fj.NormalRegulariser.paper_weight):
+        """Record ``key``_ms (median), _cost, _steps, _converged and _stop (why it stopped) of one
+        extraction; return it."""
         result = extract(solver, st, weight)
         r[f"{key}_ms"] = median_ms(lambda: extract(solver, st, weight).depth, args.repeats)
         r[f"{key}_cost"] = float(result.cost)
         r[f"{key}_steps"] = int(result.steps)
-        if converged:
-            r[f"{key}_converged"] = bool(result.converged)
+        r[f"{key}_converged"] = bool(result.converged)
+        r[f"{key}_stop"] = fj.stop_reason(result.result)
         return result
+
+    def continue_solve(key, extraction, st=state, weight=fj.NormalRegulariser.paper_weight):
+        """How converged ``extraction`` is: the solve continued from its depth map with a 100x tighter
+        tolerance and no momentum (a fresh model: it runs at least its first two steps, where the same
+        solve with a tighter tolerance can stop at the same float32 iterate and so check nothing).
+        Records the continued solve's steps and stop, the L1-rel between the two maps and the relative
+        cost drop."""
+        from fusion_jax._fusion import safe_log
+
+        rays = k.rays(*config.shape)
+        regulariser = fj.NormalRegulariser.from_prior(st.prior, weight=weight).prepare(rays)
+        cost = fj.ExtractionCost(safe_log(st.probabilities, config), regulariser, rays, config)
+        tight = fj.StencilNewton(rtol=1e-6, atol=1e-6, max_steps=200, momentum=0.0)
+        further = eqx.filter_jit(tight.solve)(cost, extraction.depth)
+        r[f"{key}_continued_steps"] = int(further.steps)
+        r[f"{key}_continued_stop"] = fj.stop_reason(further.result)
+        r[f"{key}_l1_rel_to_continued"] = float(
+            jnp.mean(jnp.abs(extraction.depth - further.depth) / further.depth)
+        )
+        drop = (extraction.cost - further.cost) / jnp.abs(extraction.cost)
+        r[f"{key}_continued_cost_drop_rel"] = float(drop)
 
     # The chosen solver (structured Newton, multigrid CG) to its tolerance; L-BFGS and the paper's GD.
     newton = measure("extraction", fj.StencilNewton())
@@ -213,10 +250,7 @@ def main(argv=None) -> int:
     r["argmax_cost"] = float(extract(fj.NoSolver()).cost)
     # The same solver stopped at a budget of 4 steps (not converged), for the record.
     measure("extraction_4steps", fj.StencilNewton(max_steps=4))
-    # How converged: the same solve with a 100x tighter tolerance (L1-rel between the two depth maps).
-    tight = extract(fj.StencilNewton(rtol=1e-6, atol=1e-6, max_steps=200))
-    r["extraction_l1_rel_to_tight_solve"] = float(jnp.mean(jnp.abs(newton.depth - tight.depth) / tight.depth))
-    r["extraction_tight_cost"] = float(tight.cost)
+    continue_solve("extraction", newton)
     if source is not None and source.lambda_normal is not None:
         # What ``make eval`` runs with this network: its calibrated lambda (stored in the checkpoint) on
         # volumes fused with its fitted likelihood calibration (when it has one), the same 3 frames.
@@ -233,8 +267,9 @@ def main(argv=None) -> int:
         r["calibrated_settings"] = (
             f"lambda_normal = {lam:g}, likelihood calibration: {source.calibration_name}"
         )
-        measure("extraction_calibrated", fj.StencilNewton(), cal_state, lam, converged=True)
-        measure("gd100_calibrated", fj.PaperGD(), cal_state, lam, converged=True)
+        calibrated = measure("extraction_calibrated", fj.StencilNewton(), cal_state, lam)
+        continue_solve("extraction_calibrated", calibrated, cal_state, lam)
+        measure("gd100_calibrated", fj.PaperGD(), cal_state, lam)
         r["extraction_calibrated_vs_gd100"] = r["extraction_calibrated_ms"] / r["gd100_calibrated_ms"]
 
     if not args.no_network:
@@ -253,6 +288,7 @@ def main(argv=None) -> int:
 
     r["photometric_speedup_vs_opencv"] = r["opencv_plane_sweep_ms"] / r["photometric_update_ms"]
     r["photometric_vs_homography_sweep"] = r["photometric_update_ms"] / r["opencv_homography_sweep_ms"]
+    r["targets"] = target_verdicts(r)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(r, indent=1) + "\n")
@@ -260,6 +296,9 @@ def main(argv=None) -> int:
     print(f"{'measure':<{width}} | value")
     print("-" * width + "-|------")
     for key, value in r.items():
+        if key in r["targets"]:
+            t = r["targets"][key]
+            value = f"{value:.4g} (target <= {t['max']:g}: {'met' if t['met'] else 'MISSED'})"
         print(f"{key:<{width}} | {value:.4g}" if isinstance(value, float) else f"{key:<{width}} | {value}")
     print(f"written {out}")
     return 0

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import platform
 import re
 import shlex
 import sys
@@ -21,6 +20,8 @@ from fusion_jax.data import (
     resolve_tum_sequence,
     write_synthetic_sequence,
 )
+
+from .provenance import machine_record
 
 SYNTHETIC_DEFAULT = "synthetic"
 SYNTHETIC_FRAMES = 40
@@ -167,32 +168,6 @@ def _safe_name(args) -> str:
     else:
         name = args.seq or SYNTHETIC_DEFAULT
     return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
-
-
-def machine_record() -> dict[str, str | int]:
-    """The machine a result was measured on (recorded next to every number the README shows)."""
-    import jax
-
-    d = jax.devices()[0]
-    return {
-        "device": f"{d.platform}:{d.device_kind}",
-        "cpu": cpu_model(),
-        "cpu_count": os.cpu_count() or 0,
-        "machine": platform.machine(),
-        "jax": jax.__version__,
-    }
-
-
-def cpu_model() -> str:
-    """The CPU's model name (Linux's /proc/cpuinfo, else ``platform.processor()``): two 2-core machines
-    of this project differed 1.8x in speed, so a time is only comparable with its CPU named."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def _run(args, out_root: Path, argv=None) -> int:

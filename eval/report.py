@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import matplotlib
@@ -14,6 +15,7 @@ import numpy as np  # noqa: E402
 import fusion_jax as fj  # noqa: E402
 from fusion_jax.data import atomic_dir  # noqa: E402
 
+from .provenance import code_record  # noqa: E402
 from .run import EvaluationResult  # noqa: E402
 
 ROW_NAMES = {
@@ -151,6 +153,7 @@ def metrics_json(result: EvaluationResult, sequence: str) -> dict:
         num_bins=u_bins(result.keyframes[0]) if result.keyframes else None,
         command=result.command,
         machine=result.machine,
+        **code_record(),
         wall_time_s=result.wall_time_s,
         averaging="mean over keyframes of per-keyframe metrics; 'pooled' holds all valid pixels together",
         pooled={t: result.pooled(t) for t in ("fusion", "regularisation", "warping")},
@@ -175,7 +178,27 @@ def metrics_json(result: EvaluationResult, sequence: str) -> dict:
             for k in result.keyframes
         ],
     )
-    return json.loads(json.dumps(out, default=float).replace("NaN", "null"))
+    return json_safe(out)
+
+
+def json_safe(x):
+    """``x`` with numpy and JAX scalars and arrays as Python numbers and lists, and every non-finite
+    float (NaN, +-inf: a metric with no valid pixel) as None, so that ``json.dumps`` writes standard
+    JSON (``null``) and strings are left as they are."""
+    if isinstance(x, dict):
+        return {str(k): json_safe(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [json_safe(v) for v in x]
+    if x is None or isinstance(x, str | bool):
+        return x
+    if isinstance(x, int | np.integer | np.bool_):
+        return bool(x) if isinstance(x, np.bool_) else int(x)
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(x) else None
+    if hasattr(x, "__array__"):  # numpy and JAX arrays
+        a = np.asarray(x)
+        return json_safe(a.item() if a.ndim == 0 else a.tolist())
+    raise TypeError(f"metrics.json: cannot serialise {type(x).__name__} {x!r}")
 
 
 def u_bins(k) -> int:
@@ -330,7 +353,8 @@ def write_report(result: EvaluationResult, sequence: str, config: fj.FusionConfi
     out_dir = Path(out_dir)
     with atomic_dir(out_dir) as tmp:
         (tmp / "tables.md").write_text(markdown_tables(result, sequence) + "\n")
-        (tmp / "metrics.json").write_text(json.dumps(metrics_json(result, sequence), indent=1) + "\n")
+        metrics = json.dumps(metrics_json(result, sequence), indent=1, allow_nan=False)
+        (tmp / "metrics.json").write_text(metrics + "\n")
         if result.keyframes:
             picks = sorted({0, len(result.keyframes) // 2, len(result.keyframes) - 1})
             for j in picks:

@@ -73,10 +73,12 @@ from ._solvers import SOLVERS as SOLVERS
 from ._solvers import AbstractExtractionSolver as AbstractExtractionSolver
 from ._solvers import Extraction as Extraction
 from ._solvers import ExtractionCost as ExtractionCost
+from ._solvers import ExtractionResult as ExtractionResult
 from ._solvers import HierarchicalLBFGS as HierarchicalLBFGS
 from ._solvers import NoSolver as NoSolver
 from ._solvers import PaperGD as PaperGD
 from ._solvers import StencilNewton as StencilNewton
+from ._solvers import stop_reason as stop_reason
 from ._stencil import Multigrid as Multigrid
 from ._stencil import Stencil as Stencil
 from ._stencil import solve_stencil as solve_stencil

@@ -55,19 +55,92 @@ KDE_CURVATURE_FLOOR = 1e-2
 _TAGS = frozenset({lx.symmetric_tag, lx.positive_semidefinite_tag})
 
 
+class ExtractionResult(optx.RESULTS):  # pyright: ignore
+    """optimistix's ``RESULTS``, and one it has no member for: the line search failed. optimistix's
+    backtracking search never reports a failure; it halves the step until the step budget runs out,
+    which optimistix reports as the step cap (``_optimistix_result`` tells the two apart)."""
+
+    line_search_failed = (
+        "The line search rejected every step it tried, 20 or more in a row, until the step budget ran "
+        "out: the direction does not descend (a wrong gradient or model)."
+    )
+
+
+# ``stop_reason``'s labels, one per cause (several optimistix results share a cause).
+STOP_REASONS = {
+    "successful": "converged",
+    "max_steps_reached": "step cap",
+    "nonlinear_max_steps_reached": "step cap",
+    "nonlinear_divergence": "divergence",
+    "nonfinite": "divergence",
+    "line_search_failed": "line search",
+    "singular": "linear solve",
+    "breakdown": "linear solve",
+    "stagnation": "linear solve",
+    "conlim": "linear solve",
+    "nonfinite_input": "linear solve",
+}
+# A search whose step size has shrunk below this (20 halvings in a row) has failed, not slowed down.
+LINE_SEARCH_FAILED_STEP = 2.0**-20
+
+
+def stop_reason(result) -> str:
+    """Why a solve stopped, from its ``Extraction.result`` (or any optimistix ``RESULTS`` value):
+    "converged", "step cap", "divergence" (non-finite or diverging iterates), "line search" or
+    "linear solve"."""
+    result = _as_result(result)
+    for name, label in STOP_REASONS.items():
+        if bool(result == getattr(ExtractionResult, name)):
+            return label
+    raise ValueError(f"stop_reason: not an optimistix result: {result!r}")
+
+
+def _as_result(result) -> ExtractionResult:
+    """An optimistix (or lineax) result as an ``ExtractionResult``."""
+    if getattr(result, "_enumeration", None) is ExtractionResult:
+        return result
+    try:
+        return ExtractionResult.promote(result)
+    except ValueError:
+        raise ValueError(f"stop_reason: not an optimistix result: {result!r}") from None
+
+
+def _optimistix_result(sol: optx.Solution) -> ExtractionResult:
+    """The solve's result, with a step cap reached while the line search was rejecting every step
+    (its step size shrunk below ``LINE_SEARCH_FAILED_STEP``) told apart as a line-search failure."""
+    result = _as_result(sol.result)
+    search = getattr(sol.state, "search_state", None)
+    step_size = getattr(search, "step_size", None)
+    if step_size is None:
+        return result
+    failed = (result == ExtractionResult.nonlinear_max_steps_reached) & (step_size < LINE_SEARCH_FAILED_STEP)
+    return ExtractionResult.where(failed, ExtractionResult.line_search_failed, result)
+
+
+def _fixed_budget_result(converged, cost) -> ExtractionResult:
+    """The result of a solver without optimistix's verdict: converged, diverged (a non-finite cost) or
+    stopped at its step budget."""
+    capped = ExtractionResult.where(
+        jnp.isfinite(cost), ExtractionResult.nonlinear_max_steps_reached, ExtractionResult.nonfinite
+    )
+    return ExtractionResult.where(converged, ExtractionResult.successful, capped)
+
+
 class Extraction(eqx.Module):
     """An extracted depth map with its final cost c(d), the solver steps taken and whether it converged.
 
     ``converged`` is optimistix's verdict (``RESULTS.successful``: the tolerance was met before the step
     budget) for ``StencilNewton`` and ``HierarchicalLBFGS``; for ``PaperGD`` (a fixed step count) whether
     its last step was within its tolerance, |delta d| <= atol + rtol |d| at every pixel; always true for
-    ``NoSolver``.
+    ``NoSolver``. ``result``: why the solve stopped, an ``ExtractionResult`` (``stop_reason`` names it:
+    converged, step cap, divergence, line search, linear solve).
     """
 
     depth: Float[Array, "H W"]
     cost: Float[Array, ""]
     steps: Int[Array, ""]
     converged: Bool[Array, ""]
+    result: ExtractionResult
 
 
 class ExtractionCost(eqx.Module):
@@ -168,7 +241,8 @@ class NoSolver(AbstractExtractionSolver):
     """No optimisation: the initial depth as it is (the argmax: the paper's "No Optimisation" row)."""
 
     def solve(self, cost, depth0):
-        return Extraction(depth0, cost(depth0), jnp.asarray(0, jnp.int32), jnp.asarray(True))
+        done = jnp.asarray(True)
+        return Extraction(depth0, cost(depth0), jnp.asarray(0, jnp.int32), done, ExtractionResult.successful)
 
 
 class StencilNewton(AbstractExtractionSolver):
@@ -235,7 +309,11 @@ class StencilNewton(AbstractExtractionSolver):
         fixed = jax.lax.stop_gradient(depth)
         final = _with_known_value(_evaluate, jax.lax.stop_gradient(known), fixed, cost)
         return Extraction(
-            depth, final, sol.stats["num_steps"].astype(jnp.int32), sol.result == optx.RESULTS.successful
+            depth,
+            final,
+            sol.stats["num_steps"].astype(jnp.int32),
+            sol.result == optx.RESULTS.successful,
+            _optimistix_result(sol),
         )
 
     def _solve_separable(self, cost, d0, bounds):
@@ -259,7 +337,7 @@ class StencilNewton(AbstractExtractionSolver):
         depth = depth + (newton - jax.lax.stop_gradient(newton))  # value d*, derivative the IFT's
         known = jax.lax.cond(jnp.any(fixed != sol.value), lambda: fixed_cost(fixed), lambda: sol.cost)
         final = _with_known_value(_evaluate, jax.lax.stop_gradient(known), fixed, cost)
-        return Extraction(depth, final, sol.steps, sol.converged)
+        return Extraction(depth, final, sol.steps, sol.converged, _fixed_budget_result(sol.converged, final))
 
 
 class HierarchicalLBFGS(AbstractExtractionSolver):
@@ -321,7 +399,9 @@ class HierarchicalLBFGS(AbstractExtractionSolver):
         depth = cost.clip(z_depth + scale * polish.value)
         steps = sol.stats["num_steps"] + polish.stats["num_steps"]
         # The polish has a small fixed budget by design: convergence is the main solve's.
-        return Extraction(depth, cost(depth), steps.astype(jnp.int32), sol.result == optx.RESULTS.successful)
+        final = cost(depth)
+        converged = sol.result == optx.RESULTS.successful
+        return Extraction(depth, final, steps.astype(jnp.int32), converged, _optimistix_result(sol))
 
 
 class PaperGD(AbstractExtractionSolver):
@@ -361,7 +441,9 @@ class PaperGD(AbstractExtractionSolver):
         depth = cost.clip(d_end)
         small = jnp.abs(last) <= self.atol + self.rtol * jnp.abs(d_end)
         converged = jnp.all(small) & (self.steps > 0)
-        return Extraction(depth, cost(depth), jnp.asarray(self.steps, jnp.int32), converged)
+        final = cost(depth)
+        result = _fixed_budget_result(converged, final)
+        return Extraction(depth, final, jnp.asarray(self.steps, jnp.int32), converged, result)
 
 
 # Every solver the library offers (the tests run each with each regulariser).
