@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
-import sys
 import time
 from pathlib import Path
 
@@ -35,7 +33,7 @@ import numpy as np
 import fusion_jax as fj
 from fusion_jax.data import DEFAULT_EVAL_SEED, load_tum, write_synthetic_sequence
 
-from .provenance import provenance
+from .provenance import command_line, provenance
 
 # The ratios the benchmark has a target for: key -> the largest value that meets it.
 TARGETS = {"photometric_vs_homography_sweep": 0.25, "extraction_calibrated_vs_gd100": 0.2}
@@ -181,7 +179,7 @@ def main(argv=None) -> int:
             prior_name = f"{'shipped ' if args.checkpoint is None else ''}network ({source.name})"
     state = fj.init_keyframe(kf.image, kf.pose, prior, config)
     r = {
-        **provenance(shlex.join(["python", "-m", "eval.bench", *(sys.argv[1:] if argv is None else argv)])),
+        **provenance(command_line("eval.bench", argv)),
         "resolution": f"{config.width}x{config.height}x{config.num_bins}",
         "prior": prior_name,
     }

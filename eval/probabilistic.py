@@ -230,12 +230,16 @@ def probabilistic_metrics(
 
 
 def average_probabilistic(per_map: list[dict[str, float]]) -> dict[str, float]:
-    """Mean of each probabilistic score over maps (keyframes), skipping maps where it is not finite."""
+    """Mean of each probabilistic score over maps (keyframes), skipping maps where it is not finite;
+    ``nonfinite_maps``: how many maps each score skipped (only the scores that skipped any)."""
     keys = [k for k in PROBABILISTIC_METRICS + ("ause_l1_rel_entropy",) if all(k in m for m in per_map)]
-    out = {}
+    out, skipped = {}, {}
     for k in keys:
         v = [m[k] for m in per_map if np.isfinite(m[k])]
         out[k] = float(np.mean(v)) if v else float("nan")
+        if len(v) < len(per_map):
+            skipped[k] = len(per_map) - len(v)
+    out["nonfinite_maps"] = skipped
     return out
 
 

@@ -9,7 +9,9 @@ import importlib.metadata
 import os
 import platform
 import re
+import shlex
 import subprocess
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,6 +77,12 @@ def _version(name: str) -> str | None:
         return importlib.metadata.version(name)
     except importlib.metadata.PackageNotFoundError:
         return None
+
+
+def command_line(module: str, argv: list[str] | None) -> str:
+    """The command as a user types it: ``python -m MODULE`` and its arguments (``argv``; None: the
+    process's own)."""
+    return shlex.join(["python", "-m", module, *(sys.argv[1:] if argv is None else argv)])
 
 
 def provenance(command: str) -> dict:

@@ -85,8 +85,14 @@ def tables_from_metrics(m: dict, heading: str = "#") -> str:
         "",
     ]
     if m.get("unconverged"):
-        rows = ", ".join(f"{k} {v}" for k, v in m["unconverged"].items())
-        lines += [f"Extractions that stopped at the step cap, unconverged (keyframes per row): {rows}.", ""]
+        rows = ", ".join(f"{k} {v}{_stop_reasons(m, k)}" for k, v in m["unconverged"].items())
+        lines += [f"Extractions that did not converge (keyframes per row, why where recorded): {rows}.", ""]
+    skipped = {
+        f"{t}/{r}": v["nonfinite_maps"] for t in TITLES for r, v in m[t].items() if v.get("nonfinite_maps")
+    }
+    if skipped:
+        rows = "; ".join(f"{k}: " + ", ".join(f"{s} {n}" for s, n in v.items()) for k, v in skipped.items())
+        lines += [f"Keyframes left out of a probabilistic score (not finite there): {rows}.", ""]
     failed = {f"{t}/{r}": v["failed"] for t in TITLES for r, v in m[t].items() if v.get("failed")}
     if failed:
         rows = ", ".join(f"{k} {v}" for k, v in failed.items())
@@ -107,6 +113,17 @@ def tables_from_metrics(m: dict, heading: str = "#") -> str:
         lines.append("")
     lines += probabilistic_table(m, heading)
     return "\n".join(lines)
+
+
+def _stop_reasons(m: dict, row: str) -> str:
+    """Why the unconverged extractions of ``row`` stopped, e.g. ' (step cap 2, line search 1)', when the
+    per-keyframe rows record it (``fj.stop_reason``); '' otherwise."""
+    reasons: dict[str, int] = {}
+    for k in m.get("per_keyframe", []):
+        solve = k["rows"].get(row, {})
+        if not solve.get("converged", True) and solve.get("stop_reason"):
+            reasons[solve["stop_reason"]] = reasons.get(solve["stop_reason"], 0) + 1
+    return " (" + ", ".join(f"{r} {n}" for r, n in reasons.items()) + ")" if reasons else ""
 
 
 def _f(x) -> str:

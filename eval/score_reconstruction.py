@@ -19,8 +19,8 @@ import numpy as np
 import fusion_jax as fj
 from fusion_jax.data import DataError, atomic_file, load_dvmvs
 
-from .cli import machine_record
 from .metrics import average_metrics, depth_metrics, error_sums, pooled_metrics
+from .provenance import provenance
 
 
 def ply_vertex_count(path: Path) -> int:
@@ -90,7 +90,7 @@ def main(argv=None) -> int:
         return 2
     result["command"] = shlex.join(["python", "-m", "eval.score_reconstruction", *(argv or sys.argv[1:])])
     result["reconstruction"] = {"images": str(args.dvmvs), "settings": _settings(Path(args.out))}
-    result["machine"] = machine_record()
+    result.update(provenance(result["command"]))  # command, machine, commit, dirty, versions
     if args.json is not None:
         with atomic_file(args.json) as tmp:
             tmp.write_text(json.dumps(result, indent=1) + "\n")

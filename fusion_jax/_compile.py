@@ -11,6 +11,7 @@ decorated here; other backends, and XLA versions without the option, compile as 
 from __future__ import annotations
 
 import functools
+import warnings
 
 import equinox as eqx
 import jax
@@ -34,14 +35,29 @@ def _inside_a_transformation(args, kwargs) -> bool:
 
     Looking only at our own arguments is not enough: a user's ``jax.jit(lambda x: extract(state, ...))``
     may pass nothing but closed-over constants. JAX has no public "is a trace active" query; its own
-    ``trace_state_clean`` (stable since jax 0.4.36) answers it, and the tracer test is the fallback.
+    ``trace_state_clean`` (stable since jax 0.4.36) answers it. A JAX without it gets the tracer test on
+    the arguments, which misses the closed-over case, and a warning that says so (``_warn_fallback``).
     """
     try:
         from jax._src import core as _core
 
-        return not _core.trace_state_clean()
-    except (ImportError, AttributeError):  # a JAX without it: fall back on the arguments
+        clean = _core.trace_state_clean
+    except (ImportError, AttributeError):  # a JAX without it: fall back on the arguments, not silently
+        _warn_fallback()
         return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves((args, kwargs)))
+    return not clean()
+
+
+@functools.cache
+def _warn_fallback() -> None:
+    """Once per process: the tracer test is a weaker check than the one this JAX lacks."""
+    warnings.warn(
+        f"fusion_jax: jax {jax.__version__} has no jax._src.core.trace_state_clean; a fusion_jax function "
+        "called inside jax.jit/grad/vmap with only closed-over arrays may compile with top-level options "
+        "and fail",
+        RuntimeWarning,
+        stacklevel=4,
+    )
 
 
 def jit(fun):

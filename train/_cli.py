@@ -135,6 +135,9 @@ def _resolve_pretrained(args) -> tuple[str | None, str | None]:
     return args.pretrained, None
 
 
+GENERATED = ("synthetic", "realistic")  # source kinds whose ARG is a count of generated rooms, not a folder
+
+
 def _lineage(meta: dict) -> dict:
     """What a fine-tuned network keeps of the checkpoint it started from: its training record, nested."""
     keys = ("command", "steps", "wall_time_s", "training_data", "train_config", "validation", "parent")
@@ -268,6 +271,8 @@ def _main(argv: list[str] | None) -> int:
                 {
                     "kind": s.spec.kind,
                     "source": s.spec.arg,
+                    # Where it was, whatever the current folder (train.calibrate_fusion's held-out split).
+                    **({} if s.spec.kind in GENERATED else {"path": str(Path(s.spec.arg).resolve())}),
                     "weight": s.spec.weight,
                     "train_frames": len(s.train),
                     "val_frames": len(s.val),

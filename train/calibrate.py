@@ -88,7 +88,11 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m train.calibrate", description=__doc__.splitlines()[0])
     p.add_argument("checkpoint")
     p.add_argument("--out", default=None, help="write here instead of updating the checkpoint in place")
-    p.add_argument("--sevenscenes", default="../shared/data/7scenes/redkitchen_even500")
+    p.add_argument(
+        "--sevenscenes",
+        default="../shared/data/7scenes/redkitchen_even500",
+        help="real frames for the boundary offset ('' for synthetic frames only)",
+    )
     p.add_argument("--tuning-frames", type=int, default=18)
     args = p.parse_args(argv)
     assert TUNING_SEED != DEFAULT_EVAL_SEED
@@ -98,8 +102,16 @@ def main(argv=None) -> int:
         config = fj.FusionConfig()
         network.check_config(config)
         train_frames = []
-        if Path(args.sevenscenes).is_dir():
+        if args.sevenscenes:
+            if not Path(args.sevenscenes).is_dir():  # never fall back to synthetic frames without a word
+                raise DataError(
+                    f"--sevenscenes {args.sevenscenes}: no such folder (the boundary offset is fitted on "
+                    "its frames; --sevenscenes '' fits it on synthetic frames only)"
+                )
             train_frames += load_sevenscenes(args.sevenscenes, config=config, stride=25).frames
+        else:
+            note = "python -m train.calibrate: note: the boundary offset is fitted on synthetic frames only"
+            print(note, file=sys.stderr)
         synthetic = write_synthetic_sequence(Path("data") / "synthetic_calib_seed0001", seed=1, num_frames=10)
         train_frames += load_tum(synthetic, config=config).frames
         tuning = write_synthetic_sequence(
@@ -123,6 +135,7 @@ def main(argv=None) -> int:
     meta["calibration"] = {
         "boundary_fraction_train": fraction,
         "boundary_frames": len(train_frames),
+        "boundary_sources": ([args.sevenscenes] if args.sevenscenes else []) + ["synthetic seed 1"],
         "lambda_grid_l1_rel": {str(k): v for k, v in scores.items()},
         "tuning_scene": f"synthetic seed {TUNING_SEED}, {len(tuning_frames)} frames",
         "volumes": "fused with the fitted calibration" if calibration else "fused with the paper's model",

@@ -45,6 +45,7 @@ import numpy as np
 import optax
 
 import fusion_jax as fj
+from eval.provenance import command_line, provenance
 from fusion_jax._calibration import FIELDS
 from fusion_jax.data import DataError, atomic_file, load_dvmvs, load_sevenscenes
 from fusion_jax.network import CheckpointError, PriorNetwork, load_checkpoint, save_checkpoint
@@ -303,11 +304,34 @@ def fit_calibration(
     return _from_raw(raw, base), history
 
 
+# Where relative ``training_data`` sources are resolved: ``python -m train`` runs from the repository
+# root (``make train``), so the shipped checkpoint records ``../shared/data/...`` relative to it.
+REPOSITORY = Path(__file__).resolve().parents[1]
+GENERATED_KINDS = ("synthetic", "realistic")  # their ``source`` is a count of generated rooms
+
+
+def _training_folder(src: dict) -> Path:
+    """The folder a ``training_data`` record names: its absolute ``path`` (recorded since it was added),
+    else its ``source``, resolved against the repository root when relative (never against the
+    current directory: from another one every frame would count as held out)."""
+    path = Path(src.get("path") or src["source"])
+    return (path if path.is_absolute() else REPOSITORY / path).resolve()
+
+
 def _training_record(folder, metadata: dict) -> dict | None:
-    """The checkpoint's ``training_data`` record of ``folder`` (None: the network never trained on it)."""
+    """The checkpoint's ``training_data`` record of ``folder`` (None: the network never trained on it).
+    A DataError when a folder the record names is missing: which frames are held out is then unknown."""
     here = Path(folder).resolve()
     for src in metadata.get("training_data", []):
-        if src.get("kind") != "synthetic" and Path(src["source"]).resolve() == here:
+        if src.get("kind") in GENERATED_KINDS:
+            continue
+        trained = _training_folder(src)
+        if not trained.is_dir():
+            raise DataError(
+                f"the checkpoint's training_data names {src['source']!r} ({trained}), which is missing: "
+                f"cannot tell which frames of {folder} the network trained on"
+            )
+        if trained == here:
             return src
     return None
 
@@ -483,7 +507,7 @@ def _load_cache(path: Path):
     )
 
 
-def fit_warp(args, network, ckpt, sources, config, log) -> int:
+def fit_warp(args, network, ckpt, sources, config, log, argv=None) -> int:
     """``--warp-only``: keep the checkpoint's fitted calibration and fit its warp weight gamma on
     consecutive keyframe pairs (the previous keyframe fused with its frames, warped into the next)."""
     stored = dict(ckpt.metadata.get("fusion_calibration", {}))
@@ -530,6 +554,9 @@ def fit_warp(args, network, ckpt, sources, config, log) -> int:
         "wall_time_s": time.perf_counter() - t0,
     }
     log(json.dumps(result, indent=1))
+    if args.report:  # results/calibration_warp.json
+        record = {**provenance(command_line("train.calibrate_fusion", argv)), **result}
+        Path(args.report).write_text(json.dumps(record, indent=1) + "\n")
     if not args.dry_run:
         stored.update(warp_weight=result["warp_weight"], warp_fit=result)
         meta = dict(ckpt.metadata, fusion_calibration=stored)
@@ -591,7 +618,7 @@ def main(argv=None) -> int:
         print(f"python -m train.calibrate_fusion: error: {e}", file=sys.stderr)
         return 2
     if args.warp_only:
-        return fit_warp(args, network, ckpt, sources, config, log)
+        return fit_warp(args, network, ckpt, sources, config, log, argv)
     lambda_normal = float(ckpt.metadata.get("lambda_normal", fj.NormalRegulariser.paper_weight))
     cache = Path(args.cache) if args.cache else None
     if cache is not None and cache.is_file():  # resume: the SSD samples are the slow part
@@ -684,7 +711,8 @@ def main(argv=None) -> int:
         "wall_time_s": time.perf_counter() - t0,
     }
     if args.report:
-        Path(args.report).write_text(json.dumps(summary, indent=1) + "\n")
+        record = {**provenance(command_line("train.calibrate_fusion", argv)), **summary}
+        Path(args.report).write_text(json.dumps(record, indent=1) + "\n")
     if not args.dry_run:
         meta = dict(ckpt.metadata, fusion_calibration=dict(chosen.to_dict(), model=best, fit=summary))
         out = save_checkpoint(args.out or args.checkpoint, jax.tree.map(np.asarray, ckpt.variables), meta)

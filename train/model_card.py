@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 import fusion_jax as fj
+from eval.provenance import command_line, provenance
 from eval.readme import PRIOR_COLUMNS, prior_table
 from fusion_jax.data import DataError, load_dvmvs, load_sevenscenes, load_tum
 from fusion_jax.network import CheckpointError, PriorNetwork
@@ -238,7 +239,7 @@ def main(argv=None) -> int:
         if args.reuse:
             comparison = json.loads(args.json.read_text())
         else:
-            comparison = compare(args)
+            comparison = {**provenance(command_line("train.model_card", argv)), **compare(args)}
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps(comparison, indent=1) + "\n")
         meta = PriorNetwork.from_checkpoint(args.checkpoint).metadata

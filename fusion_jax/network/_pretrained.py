@@ -14,6 +14,7 @@ BatchNorm weight/bias go to params scale/bias, running_mean/var to batch_stats m
 from __future__ import annotations
 
 import os
+import pickle
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -28,7 +29,8 @@ class PretrainedError(ValueError):
 
 
 def read_state_dict(source: Mapping[str, np.ndarray] | str | os.PathLike) -> dict[str, np.ndarray]:
-    """A dict of numpy arrays from a mapping, an ``.npz`` file or (with torch installed) a ``.pth`` file."""
+    """A dict of numpy arrays from a mapping, an ``.npz`` file or (with torch installed) a ``.pth`` file
+    holding a state dict (read with ``torch.load(weights_only=True)``: no other objects)."""
     if isinstance(source, Mapping):
         return {k: np.asarray(v) for k, v in source.items()}
     path = Path(source)
@@ -41,9 +43,15 @@ def read_state_dict(source: Mapping[str, np.ndarray] | str | os.PathLike) -> dic
         import torch
     except ImportError as e:
         raise PretrainedError(f"reading {path} needs torch (pip install '.[convert]') or an .npz") from e
-    sd = torch.load(path, map_location="cpu", weights_only=False)
-    if hasattr(sd, "state_dict"):
-        sd = sd.state_dict()
+    # weights_only: tensors and plain containers only; a pickle that names any other object (which
+    # unpickling would run) is refused, not executed.
+    try:
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise PretrainedError(f"{path}: not a plain state dict of tensors, refused ({reason})") from None
+    if not isinstance(sd, Mapping):
+        raise PretrainedError(f"{path}: holds a {type(sd).__name__}, not a state dict (name -> tensor)")
     return {k: v.detach().cpu().numpy() for k, v in sd.items()}
 
 
