@@ -39,7 +39,10 @@ def _pose(fn):
 
 UNIFORM = fj.uniform_prior(CFG)
 BAD_CALLS = {
-    "image NaN pixel": (lambda s: fj.add_frame(s, _with(IMG, (3, 4, 1), np.nan), np.eye(4), K, CFG), "image"),
+    "image NaN pixel": (
+        lambda s: fj.add_frame(s, _with(IMG, (3, 4, 1), np.nan), np.eye(4), K, CFG),
+        "image: contains non-finite values",
+    ),
     "image inf pixel": (
         lambda s: fj.init_keyframe(_with(IMG, (0, 0, 0), np.inf), np.eye(4), UNIFORM, CFG),
         "image: contains non-finite",
@@ -59,7 +62,10 @@ BAD_CALLS = {
         lambda s: fj.add_frame(s, IMG, np.diag([1.0, 1.0, -1.0, 1.0]), K, CFG),
         "det R = -1",
     ),
-    "pose NaN": (lambda s: fj.add_frame(s, IMG, _with(np.eye(4), (0, 3), np.nan), K, CFG), "non-finite"),
+    "pose NaN": (
+        lambda s: fj.add_frame(s, IMG, _with(np.eye(4), (0, 3), np.nan), K, CFG),
+        "world_from_camera: contains non-finite values",
+    ),
     "SE3 quaternion norm 1e-8": (
         lambda s: fj.add_frame(s, IMG, jaxlie.SE3(jnp.array([1e-8, 0, 0, 0, 0, 0, 0.0])), K, CFG),
         "quaternion norm is 1e-08",
@@ -117,11 +123,11 @@ BAD_CALLS = {
     ),
     "regulariser not a regulariser": (
         lambda s: fj.extract_depth(s.probabilities, K, CFG, regulariser="normals"),
-        "regulariser",
+        "regulariser: need a fusion_jax.AbstractRegulariser, got 'normals'",
     ),
     "solver not a solver": (
         lambda s: fj.extract_depth(s.probabilities, K, CFG, regulariser=fj.NoRegulariser(), solver="gd"),
-        "solver",
+        "solver: need a fusion_jax.AbstractExtractionSolver, got 'gd'",
     ),
     "previous of another config": (
         lambda s: fj.init_keyframe(
@@ -143,21 +149,37 @@ BAD_CALLS = {
         ),
         "probabilities: contains non-finite",
     ),
-    "intrinsics not an Intrinsics": (lambda s: fj.add_frame(s, IMG, np.eye(4), np.eye(3), CFG), "intrinsics"),
+    "intrinsics not an Intrinsics": (
+        lambda s: fj.add_frame(s, IMG, np.eye(4), np.eye(3), CFG),
+        "intrinsics: need a fusion_jax.Intrinsics, got ndarray",
+    ),
 }
 
 
-@pytest.mark.parametrize("case", sorted(BAD_CALLS))
-def test_bad_input_is_one_value_error_naming_it(case, state):
-    call, needle = BAD_CALLS[case]
-    # A wrong type is a TypeError under the suite's runtime type checking (jaxtyping + beartype), which
-    # names the parameter over several lines; our own checks raise one-line ValueErrors.
-    with pytest.raises((ValueError, TypeError)) as e:
-        call(state)
+@pytest.fixture
+def refused(request):
+    """The exception a wrong argument raises: our one-line ValueError. Under the suite's runtime type
+    checking (jaxtyping + beartype) a wrong *type* may be refused first with a TypeError, which would pass
+    with our own check deleted: so ``make test`` also runs this module uninstrumented
+    (``test_validation_uninstrumented``), where only the ValueError counts."""
+    if request.config.getoption("--jaxtyping-packages", default=None):
+        return (ValueError, TypeError)
+    return ValueError
+
+
+def _one_line_value_error(e, needle: str, *, first: bool = False) -> None:
+    """Ours: a ValueError on one line holding ``needle`` (``first``: starting with it)."""
     message = str(e.value)
-    assert needle in message, message
     if isinstance(e.value, ValueError):
-        assert "\n" not in message
+        assert (message.startswith(needle) if first else needle in message) and "\n" not in message, message
+
+
+@pytest.mark.parametrize("case", sorted(BAD_CALLS))
+def test_bad_input_is_one_value_error_naming_it(case, state, refused):
+    call, needle = BAD_CALLS[case]
+    with pytest.raises(refused) as e:
+        call(state)
+    _one_line_value_error(e, needle)
 
 
 @pytest.mark.parametrize(
@@ -171,10 +193,10 @@ def test_bad_input_is_one_value_error_naming_it(case, state):
         ("num_bins", 64.0),
     ],
 )
-def test_config_weights_must_be_finite_and_non_negative(field, value):
-    # A wrong type may be refused by the suite's runtime type checking (beartype) before our own check.
-    with pytest.raises((ValueError, TypeError), match=field):
+def test_config_weights_must_be_finite_and_non_negative(field, value, refused):
+    with pytest.raises(refused) as e:
         fj.FusionConfig(**{field: value})
+    _one_line_value_error(e, field, first=True)
 
 
 @pytest.mark.parametrize(
@@ -193,13 +215,11 @@ def test_config_weights_must_be_finite_and_non_negative(field, value):
         (lambda: fj.PaperGD(step=float("nan")), "step"),
     ],
 )
-def test_extraction_weights_and_budgets_are_checked(make, field):
+def test_extraction_weights_and_budgets_are_checked(make, field, refused):
     """The regularisers' weights and the solvers' tolerances and budgets: one ValueError naming the field."""
-    # A wrong type may be refused first by the suite's runtime type checking (a multi-line TypeError).
-    with pytest.raises((ValueError, TypeError), match=field) as e:
+    with pytest.raises(refused) as e:
         make()
-    if isinstance(e.value, ValueError):
-        assert "\n" not in str(e.value)
+    _one_line_value_error(e, f"{field}:", first=True)
 
 
 def test_traced_weights_are_not_checked_and_stay_leaves():

@@ -15,11 +15,6 @@ from fusion_jax.data import DataError, load_sevenscenes
 SMALL = FusionConfig(width=32, height=24)
 
 
-def shared_data() -> Path:
-    env = os.environ.get("FUSION_SHARED_DATA")
-    return Path(env) if env else Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
-
-
 def write_frame(root: Path, i: int, *, depth_mm=1500, pose=None, ext="png", with_depth=True, with_pose=True):
     stem = root / f"frame-{i:06d}"
     img = np.full((60, 80, 3), (10, 20, 200), np.uint8)  # BGR: red
@@ -125,10 +120,10 @@ def test_no_frame_has_depth_names_first_colour(tmp_path):
         load_sevenscenes(root, config=SMALL)
 
 
-def test_real_redkitchen_few_frames():
-    root = shared_data() / "7scenes" / "redkitchen_even500"
+def test_real_redkitchen_few_frames(shared_data):
+    root = shared_data / "7scenes" / "redkitchen_even500"
     if not root.is_dir():
-        pytest.skip("../shared/data/7scenes/redkitchen_even500 absent")
+        pytest.skip(f"{root} absent")
     seq = load_sevenscenes(root, max_frames=3, stride=5)
     assert [f.name for f in seq.frames] == ["frame-000000", "frame-000010", "frame-000020"]
     f = seq.frames[0]

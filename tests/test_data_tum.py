@@ -29,15 +29,11 @@ from fusion_jax.data._tum import matrix_to_quat, quat_to_matrix
 SMALL = FusionConfig(width=32, height=24)
 
 
-def shared_data() -> Path:
-    env = os.environ.get("FUSION_SHARED_DATA")
-    return Path(env) if env else Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
-
-
-def need(rel: str) -> Path:
-    p = shared_data() / rel
+def need(shared_data: Path, rel: str) -> Path:
+    """``shared_data / rel`` (the conftest fixture's folder), or a skip naming it when it is absent."""
+    p = shared_data / rel
     if not p.is_dir():
-        pytest.skip(f"../shared/data/{rel} absent")
+        pytest.skip(f"{p} absent")
     return p
 
 
@@ -463,8 +459,8 @@ def test_load_tum_all_outside_ground_truth(tmp_path):
 # --- real TUM data --------------------------------------------------------------------------------
 
 
-def test_real_rpy_association_and_first_frames():
-    root = need("tum/rgbd_dataset_freiburg1_rpy")
+def test_real_rpy_association_and_first_frames(shared_data):
+    root = need(shared_data, "tum/rgbd_dataset_freiburg1_rpy")
     rgb_t, _ = read_tum_list(root / "rgb.txt")
     dep_t, _ = read_tum_list(root / "depth.txt")
     pairs = associate(rgb_t, dep_t)
@@ -506,8 +502,8 @@ def warp_errors(src, dst) -> tuple[float, float]:
     )
 
 
-def test_real_fr1_xyz_pair_warps_consistently():
-    seq = load_tum(need("tum/fr1_xyz_two_frames"))
+def test_real_fr1_xyz_pair_warps_consistently(shared_data):
+    seq = load_tum(need(shared_data, "tum/fr1_xyz_two_frames"))
     assert len(seq) == 2 and seq.dropped == {"no_depth": 0, "no_pose": 0}
     warped, identity = warp_errors(seq.frames[0], seq.frames[1])
     assert warped < 0.7 * identity, (warped, identity)
