@@ -35,11 +35,18 @@ def test_paper_calibration_matches_the_default_mapper():
     off = fj.FusionCalibration(warp_weight=1e-6)
     c2 = fj.init_keyframe(reference, pose, prior, CONFIG, previous=a, intrinsics=k, calibration=off)
     np.testing.assert_allclose(np.asarray(c2.probabilities), np.asarray(prior.probabilities), atol=1e-4)
-    # A tempered prior is flatter; a fitted calibration changes the fused volume.
+    # A tempered prior is the keyframe's volume before any frame: q = 0.9 softmax(log p / 4) + 0.1 / K,
+    # written out in float64, and flatter than the untempered keyframe (also before any frame).
     hot = fj.FusionCalibration(prior_temperature=4.0, prior_uniform_weight=0.1, photometric_temperature=8.0)
     c = fj.init_keyframe(image, np.eye(4), prior, CONFIG, calibration=hot)
-    assert float(jnp.mean(fj.entropy(c.probabilities))) > float(jnp.mean(fj.entropy(a.probabilities))) - 1e-3
-    assert float(jnp.min(c.probabilities)) >= 0.1 / 16 - 1e-7  # the uniform mixture is a floor
+    untempered = fj.init_keyframe(image, np.eye(4), prior, CONFIG)
+    log_p = np.log(np.asarray(prior.probabilities, np.float64)) / 4.0
+    q = np.exp(log_p - log_p.max(-1, keepdims=True))
+    q = 0.9 * q / q.sum(-1, keepdims=True) + 0.1 / 16
+    np.testing.assert_allclose(np.asarray(c.probabilities), q, rtol=1e-4, atol=1e-6)
+    entropy = [float(jnp.mean(fj.entropy(v.probabilities))) for v in (c, untempered)]
+    flatter = entropy[0] - entropy[1]
+    assert flatter > 0.3, flatter
     assert int(fj.add_frame(c, reference, pose, k, CONFIG, calibration=hot).frames_fused) == 1
 
 

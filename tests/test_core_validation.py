@@ -149,6 +149,10 @@ BAD_CALLS = {
         ),
         "probabilities: contains non-finite",
     ),
+    "reconstruct poses count": (
+        lambda s: fj.reconstruct(np.stack([IMG] * 3), np.stack([np.eye(4)] * 2), K, lambda i: UNIFORM, CFG),
+        "poses: got shape (2, 4, 4), need (3, 4, 4)",
+    ),
     "intrinsics not an Intrinsics": (
         lambda s: fj.add_frame(s, IMG, np.eye(4), np.eye(3), CFG),
         "intrinsics: need a fusion_jax.Intrinsics, got ndarray",

@@ -111,11 +111,12 @@ def test_library_reconstruct_and_point_cloud_on_a_plane():
     assert len(xyz) > 500 and rgb.dtype == np.uint8 and np.all((conf > 0) & (conf <= 1))
     off_plane = np.abs(xyz.astype(np.float64) @ PLANE.normal - PLANE.offset)
     assert np.median(off_plane) < 0.05
-    # Our check, or first the suite's runtime shape checking (jaxtyping + beartype) as a TypeError.
-    with pytest.raises(
-        (ValueError, TypeError), match=r"poses: got shape \(5, 4, 4\), need \(6, 4, 4\)|poses"
-    ):
+    # Our check, or first the suite's runtime shape checking (jaxtyping + beartype) as a TypeError; ours
+    # alone is tested by the uninstrumented run of test_core_validation.py ("reconstruct poses count").
+    with pytest.raises((ValueError, TypeError)) as e:
         fj.reconstruct(arrays, poses[:5], k, lambda image: uniform, SMALL)
+    if isinstance(e.value, ValueError):
+        assert str(e.value).startswith("poses: got shape (5, 4, 4), need (6, 4, 4)"), e.value
 
 
 def test_shipped_network_at_small_size():
