@@ -61,7 +61,7 @@ class ExtractionResult(optx.RESULTS):  # pyright: ignore
     which optimistix reports as the step cap (``_optimistix_result`` tells the two apart)."""
 
     line_search_failed = (
-        "The line search rejected every step it tried, 20 or more in a row, until the step budget ran "
+        "The line search was rejecting every step it tried, 10 or more in a row, when the step budget ran "
         "out: the direction does not descend (a wrong gradient or model)."
     )
 
@@ -80,8 +80,10 @@ STOP_REASONS = {
     "conlim": "linear solve",
     "nonfinite_input": "linear solve",
 }
-# A search whose step size has shrunk below this (20 halvings in a row) has failed, not slowed down.
-LINE_SEARCH_FAILED_STEP = 2.0**-20
+# A search whose step size has shrunk below this (10 halvings in a row) has failed, not slowed down. (Left
+# to run on, it halves until y + step rounds to y in float32, about 24 halvings, which optimistix then
+# accepts as a zero step and reports as converged: the step budget must end it before that to be seen.)
+LINE_SEARCH_FAILED_STEP = 2.0**-10
 
 
 def stop_reason(result) -> str:
