@@ -12,6 +12,7 @@ from _suite import sigint_for_children, user_env
 
 from eval.cli import main
 from eval.metrics import average_metrics, depth_metrics, error_sums, pooled_metrics
+from eval.provenance import missing_provenance
 from fusion_jax.data import write_synthetic_sequence
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -64,7 +65,7 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
     seq = tmp_path / "tiny"
     shutil.copytree(tiny_sequence, seq)
     retime_like_a_complete_tum_sequence(seq)
-    out = tmp_path / "results"
+    out = tmp_path / "results_NaN"  # a string holding "NaN" survives the JSON (only numbers become null)
     # The temporary folder of a killed run (its pid is gone) is removed; a live one's would be kept.
     dead = subprocess.run(
         [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
@@ -90,18 +91,23 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
             m = metrics[table][row]
             assert set(m) >= {"l1_rel", "l2_rel", "rmse", "delta1", "rmse_log", "keyframes", "failed"}
             assert set(m) >= {"nll", "nll_kde", "ece", "coverage50", "coverage90", "ause_l1_rel"}
-            assert 0 <= m["l1_rel"] < 5 and 0 <= m["delta1"] <= 1
-            assert 0 < m["nll"] < 28 and 0 <= m["ece"] <= 1 and 0 <= m["coverage50"] <= m["coverage90"] <= 1
-            assert m["ause_l1_rel"] >= -1e-9  # the oracle is the best ranking
             assert m["keyframes"] == metrics["keyframes"] and m["failed"] == 0
-            for k in metrics["per_keyframe"]:
-                solve = k["rows"][f"{table}/{row}"]
+            per = [k["rows"][f"{table}/{row}"] for k in metrics["per_keyframe"]]
+            # Each table value is the mean over keyframes of the per-keyframe values beside it.
+            for key in ("l1_rel", "delta1", "nll", "ece", "coverage50", "coverage90", "ause_l1_rel"):
+                assert m[key] == pytest.approx(np.mean([x[key] for x in per]), rel=1e-5), (table, row, key)
+            assert m["ause_l1_rel"] >= -1e-9  # the oracle is the best ranking
+            for solve in per:
                 assert isinstance(solve["converged"], bool) and solve["steps"] >= 0
+                if "stop_reason" in solve:  # eval.run records fj.stop_reason where it has it
+                    assert solve["converged"] == (solve["stop_reason"] == "converged")
     assert metrics["frames"] == 3 and metrics["keyframes"] >= 1
     assert metrics["failed_keyframes"] == 0
     assert set(metrics["stage_times_s"]) == {"network", "photometric", "warping", "extraction"}
     assert metrics["stage_times_s"]["extraction"] > 0 and metrics["stage_times_s"]["network"] > 0
     assert metrics["prior"].startswith("network:")
+    # Better than a uniform volume (log K nats) on the scene it fused: the network's and the fusion's GT NLL.
+    assert metrics["fusion"]["fused"]["nll"] < np.log(64) and metrics["fusion"]["network"]["nll"] < np.log(64)
     assert metrics["regularisation"]["normals"] == metrics["fusion"]["fused"] == metrics["warping"]["on"]
     assert "pooled" in metrics
     assert "## Table 1: fusion" in (folder / "tables.md").read_text()
@@ -123,7 +129,9 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
     # The summary beside the folder is what the README's results are generated from (eval.readme).
     summary = json.loads((out / "tiny.json").read_text())
     assert summary == metrics and summary["command"].startswith("python -m eval --path ")
-    assert summary["command"].endswith("--record")
+    assert summary["command"].endswith("--record") and "results_NaN" in summary["command"]
+    assert "NaN" not in (out / "tiny.json").read_text().replace("results_NaN", "")  # null, not NaN
+    assert missing_provenance(summary) == []
     assert summary["machine"]["cpu_count"] >= 1 and summary["num_bins"] == 64
     assert isinstance(summary["machine"]["cpu"], str) and summary["machine"]["cpu"]
     from eval.readme import render

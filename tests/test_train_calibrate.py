@@ -73,6 +73,45 @@ def test_fusion_calibration_uses_only_frames_the_network_never_trained_on(tmp_pa
     assert held_out_frames(frames, tmp_path / "kitchen", {}) == (frames, 0)
 
 
+def test_held_out_split_does_not_depend_on_the_current_folder(tmp_path, monkeypatch):
+    """A relative training_data source (as the shipped checkpoint records ``../shared/data/...``) names a
+    folder relative to the repository root, wherever the command runs; an absolute ``path`` wins; a
+    source that is missing is refused (which frames are held out is then unknown)."""
+    import os
+
+    from fusion_jax.data import DataError
+    from train.calibrate_fusion import REPOSITORY, held_out_frames, trained_on
+
+    kitchen = tmp_path / "kitchen"
+    kitchen.mkdir()
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    frames = list(range(20))
+    relative = {"kind": "7scenes", "source": os.path.relpath(kitchen, REPOSITORY), "train_frames": 18}
+    assert held_out_frames(frames, kitchen, {"training_data": [relative]}) == ([18, 19], 18)
+    recorded = {"kind": "dvmvs", "source": "../moved/kitchen", "path": str(kitchen), "train_frames": 15}
+    assert held_out_frames(frames, kitchen, {"training_data": [recorded]}) == (frames[15:], 15)
+    gone = {"kind": "7scenes", "source": str(tmp_path / "gone"), "train_frames": 18}
+    with pytest.raises(DataError, match="gone.*which is missing: cannot tell which frames"):
+        held_out_frames(frames, kitchen, {"training_data": [gone, relative]})
+    with pytest.raises(DataError, match="which is missing"):
+        trained_on(kitchen, {"training_data": [gone]})
+
+
+def test_boundary_calibration_refuses_a_missing_sevenscenes_folder(tmp_path, capsys):
+    """train.calibrate fits the boundary offset on 7-Scenes frames: a missing folder is an error, not a
+    silent fit on synthetic frames only."""
+    from fusion_jax.network import DEFAULT_CHECKPOINT
+    from train.calibrate import main
+
+    path = DEFAULT_CHECKPOINT  # the shipped network (the config's 64 bins); the refusal comes before use
+    missing = tmp_path / "no_redkitchen"
+    assert main([str(path), "--sevenscenes", str(missing), "--out", str(tmp_path / "out.msgpack")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(missing) in err[0] and "no such folder" in err[0], err
+    assert not (tmp_path / "out.msgpack").exists()
+
+
 def test_unseen_scene_sources_and_equal_shares(tmp_path):
     """--unseen-network adds only sequences that checkpoint never trained on, and the fit set takes an
     equal share of pixels from each source however many keyframes it has."""
