@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import matplotlib
@@ -14,6 +15,7 @@ import numpy as np  # noqa: E402
 import fusion_jax as fj  # noqa: E402
 from fusion_jax.data import atomic_dir  # noqa: E402
 
+from .provenance import code_record  # noqa: E402
 from .run import EvaluationResult  # noqa: E402
 
 ROW_NAMES = {
@@ -84,8 +86,14 @@ def tables_from_metrics(m: dict, heading: str = "#") -> str:
         "",
     ]
     if m.get("unconverged"):
-        rows = ", ".join(f"{k} {v}" for k, v in m["unconverged"].items())
-        lines += [f"Extractions that stopped at the step cap, unconverged (keyframes per row): {rows}.", ""]
+        rows = ", ".join(f"{k} {v}{_stop_reasons(m, k)}" for k, v in m["unconverged"].items())
+        lines += [f"Extractions that did not converge (keyframes per row, why where recorded): {rows}.", ""]
+    skipped = {
+        f"{t}/{r}": v["nonfinite_maps"] for t in TITLES for r, v in m[t].items() if v.get("nonfinite_maps")
+    }
+    if skipped:
+        rows = "; ".join(f"{k}: " + ", ".join(f"{s} {n}" for s, n in v.items()) for k, v in skipped.items())
+        lines += [f"Keyframes left out of a probabilistic score (not finite there): {rows}.", ""]
     failed = {f"{t}/{r}": v["failed"] for t in TITLES for r, v in m[t].items() if v.get("failed")}
     if failed:
         rows = ", ".join(f"{k} {v}" for k, v in failed.items())
@@ -106,6 +114,17 @@ def tables_from_metrics(m: dict, heading: str = "#") -> str:
         lines.append("")
     lines += probabilistic_table(m, heading)
     return "\n".join(lines)
+
+
+def _stop_reasons(m: dict, row: str) -> str:
+    """Why the unconverged extractions of ``row`` stopped, e.g. ' (step cap 2, line search 1)', when the
+    per-keyframe rows record it (``fj.stop_reason``); '' otherwise."""
+    reasons: dict[str, int] = {}
+    for k in m.get("per_keyframe", []):
+        solve = k["rows"].get(row, {})
+        if not solve.get("converged", True) and solve.get("stop_reason"):
+            reasons[solve["stop_reason"]] = reasons.get(solve["stop_reason"], 0) + 1
+    return " (" + ", ".join(f"{r} {n}" for r, n in reasons.items()) + ")" if reasons else ""
 
 
 def _f(x) -> str:
@@ -154,6 +173,7 @@ def metrics_json(result: EvaluationResult, sequence: str) -> dict:
         num_bins=u_bins(result.keyframes[0]) if result.keyframes else None,
         command=result.command,
         machine=result.machine,
+        **code_record(),
         wall_time_s=result.wall_time_s,
         averaging="mean over keyframes of per-keyframe metrics; 'pooled' holds all valid pixels together",
         pooled={t: result.pooled(t) for t in ("fusion", "regularisation", "warping")},
@@ -179,7 +199,27 @@ def metrics_json(result: EvaluationResult, sequence: str) -> dict:
             for k in result.keyframes
         ],
     )
-    return json.loads(json.dumps(out, default=float).replace("NaN", "null"))
+    return json_safe(out)
+
+
+def json_safe(x):
+    """``x`` with numpy and JAX scalars and arrays as Python numbers and lists, and every non-finite
+    float (NaN, +-inf: a metric with no valid pixel) as None, so that ``json.dumps`` writes standard
+    JSON (``null``) and strings are left as they are."""
+    if isinstance(x, dict):
+        return {str(k): json_safe(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [json_safe(v) for v in x]
+    if x is None or isinstance(x, str | bool):
+        return x
+    if isinstance(x, int | np.integer | np.bool_):
+        return bool(x) if isinstance(x, np.bool_) else int(x)
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(x) else None
+    if hasattr(x, "__array__"):  # numpy and JAX arrays
+        a = np.asarray(x)
+        return json_safe(a.item() if a.ndim == 0 else a.tolist())
+    raise TypeError(f"metrics.json: cannot serialise {type(x).__name__} {x!r}")
 
 
 def scale_summary(result: EvaluationResult) -> dict:
@@ -349,7 +389,8 @@ def write_report(result: EvaluationResult, sequence: str, config: fj.FusionConfi
     out_dir = Path(out_dir)
     with atomic_dir(out_dir) as tmp:
         (tmp / "tables.md").write_text(markdown_tables(result, sequence) + "\n")
-        (tmp / "metrics.json").write_text(json.dumps(metrics_json(result, sequence), indent=1) + "\n")
+        metrics = json.dumps(metrics_json(result, sequence), indent=1, allow_nan=False)
+        (tmp / "metrics.json").write_text(metrics + "\n")
         if result.keyframes:
             picks = sorted({0, len(result.keyframes) // 2, len(result.keyframes) - 1})
             for j in picks:

@@ -206,7 +206,9 @@ class _Keyframe:
         handed = None if previous is None else scale.handover(previous.states["fused"].scale)
         self.states = {
             "network": fj.init_keyframe(image, pose, prior, config, calibration=cal),
-            "photometric": self._warped_start("photometric", photometric_prior, previous, warp, fj.FixedScale()),
+            "photometric": self._warped_start(
+                "photometric", photometric_prior, previous, warp, fj.FixedScale()
+            ),
             "fused": self._warped_start("fused", prior, previous, warp, scale),
             "fused_nowarp": fj.init_keyframe(
                 image, pose, prior, config, calibration=cal, scale=scale, scale_prior=handed
@@ -274,7 +276,12 @@ class _Keyframe:
             )
 
         for spec, e in zip(specs, self.clock.run_all("extraction", [solve(s) for s in specs]), strict=True):
-            cache[spec] = (np.asarray(e.depth), {"steps": int(e.steps), "converged": bool(e.converged)})
+            solve_record = {
+                "steps": int(e.steps),
+                "converged": bool(e.converged),
+                "stop_reason": fj.stop_reason(e.result),
+            }
+            cache[spec] = (np.asarray(e.depth), solve_record)
         for key, spec in rows.items():
             volume = spec[0]
             depths[key], solves[key] = cache[spec]
@@ -293,7 +300,9 @@ class _Keyframe:
         scale = {
             "factor": float(fused.scale.factor),
             "log_std": float(fused.scale.std),
-            "oracle_median_ratio": float(np.median(gt[ok]) / np.median(network_depth[ok])) if ok.any() else None,
+            "oracle_median_ratio": float(np.median(gt[ok]) / np.median(network_depth[ok]))
+            if ok.any()
+            else None,
         }
         return KeyframeResult(
             self.index,
