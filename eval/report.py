@@ -85,6 +85,19 @@ def tables_from_metrics(m: dict, heading: str = "#") -> str:
         "Metrics are averaged over keyframes (pooled figures in metrics.json).",
         "",
     ]
+    sc = m.get("scale") or {}
+    if sc.get("correlation") is not None or sc.get("log_error_rms") is not None:
+        corr = sc.get("correlation")
+        lines += [
+            "Prior scale (depth = s x the network's): the last keyframe's estimate s = "
+            f"{sc['final_factor']:.3f}; "
+            f"the oracle median ratio GT / network (a diagnostic from GT, never used) averages "
+            f"{sc['oracle_median_ratio_mean']:.3f}; RMS log error of the per-keyframe estimates "
+            f"{sc['log_error_rms']:.3f}, correlation with the oracle "
+            + ("n/a" if corr is None else f"{corr:.2f}")
+            + " (per keyframe in metrics.json).",
+            "",
+        ]
     if m.get("unconverged"):
         rows = ", ".join(f"{k} {v}{_stop_reasons(m, k)}" for k, v in m["unconverged"].items())
         lines += [f"Extractions that did not converge (keyframes per row, why where recorded): {rows}.", ""]

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
 import sys
 import time
 from pathlib import Path
@@ -200,13 +199,11 @@ def main(argv=None) -> int:
         log(
             f"  {name}: RMS log error {v['rms_log_error']:.3f} (unadapted {v['rms_log_error_unadapted']:.3f})"
         )
-    from eval.cli import machine_record
+    from eval.provenance import command_line, provenance
 
+    record = provenance(command_line("train.calibrate_scale", argv))
     report = {
-        "command": shlex.join(
-            ["python", "-m", "train.calibrate_scale", *(sys.argv[1:] if argv is None else argv)]
-        ),
-        "machine": machine_record(),
+        **record,
         "fitted": fitted.to_dict(),
         "score": best,
         "unadapted_score": fixed,
@@ -236,7 +233,7 @@ def main(argv=None) -> int:
         meta = dict(ckpt.metadata)
         meta["scale_adaptation"] = {
             **fitted.to_dict(),
-            "fit": {"sources": list(tables), "command": report["command"]},
+            "fit": {"sources": list(tables), "command": record["command"], "commit": record.get("commit")},
         }
         out = save_checkpoint(args.out or args.checkpoint, jax.tree.map(np.asarray, ckpt.variables), meta)
         log(f"wrote {out}")
