@@ -167,10 +167,11 @@ def _frame_cost_volume(
     """The frame's ``masked_ssd`` (one float array between the two compilations, not two) and, with a
     calibration (whose frame weight needs the parallax), its ``epipolar_steps`` from the same warp."""
     reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
-    images = (keyframe_normalised, reference_normalised, intrinsics, reference_from_keyframe, config)
+    keyframe_intrinsics, frame_intrinsics = intrinsics  # see _checked_frame
+    images = (keyframe_normalised, reference_normalised, keyframe_intrinsics, reference_from_keyframe, config)
     if calibration is None:
-        return masked_ssd(*normalised_cost_volume(*images)), None
-    ssd, valid, steps = normalised_cost_volume_and_steps(*images)
+        return masked_ssd(*normalised_cost_volume(*images, frame_intrinsics)), None
+    ssd, valid, steps = normalised_cost_volume_and_steps(*images, frame_intrinsics)
     return masked_ssd(ssd, valid), steps
 
 
@@ -231,11 +232,16 @@ def _frame_log_likelihood(
 _fuse_frame = jit(_fused)
 
 
-def _checked_frame(state, image, world_from_camera, intrinsics, config, calibration):
+def _checked_frame(
+    state, image, world_from_camera, intrinsics, config, calibration, keyframe_intrinsics=None
+):
     """The checked arguments of a frame against a keyframe, in the order of the compiled functions:
-    (state, keyframe normalised, frame normalised, SE3 pose, intrinsics, config, calibration)."""
+    (state, keyframe normalised, frame normalised, SE3 pose, (keyframe intrinsics, frame intrinsics),
+    config, calibration); the keyframe's intrinsics are the frame's unless given."""
     check_state(state, config)
     check_intrinsics(intrinsics)
+    if keyframe_intrinsics is not None:
+        check_intrinsics(keyframe_intrinsics, "keyframe_intrinsics")
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
     return (
@@ -243,7 +249,7 @@ def _checked_frame(state, image, world_from_camera, intrinsics, config, calibrat
         state.normalised,
         _normalise(image),
         pose,
-        intrinsics,
+        (intrinsics if keyframe_intrinsics is None else keyframe_intrinsics, intrinsics),
         config,
         _check_calibration(calibration),
     )
@@ -257,8 +263,12 @@ def add_frame(
     config: FusionConfig,
     *,
     calibration: FusionCalibration | None = None,
+    keyframe_intrinsics: Intrinsics | None = None,
 ) -> KeyframeState:
     """Fuse one reference frame's photometric likelihood into the keyframe volume.
+
+    ``intrinsics`` are the frame's; ``keyframe_intrinsics`` the keyframe's where its camera differs
+    (None: the same camera).
 
     ``calibration``: a ``FusionCalibration`` whose photometric part (temperature, outlier weight, frame
     weight w (n + 1)^-beta for the keyframe's n-th frame, parallax weight rho per ray) replaces
@@ -266,7 +276,9 @@ def add_frame(
 
     The same as ``fuse_frame(state, frame_log_likelihood(state, ...), config)`` (to float rounding without
     a calibration: ``fuse_photometric``), in fewer passes."""
-    return _add_frame(*_checked_frame(state, image, world_from_camera, intrinsics, config, calibration))
+    return _add_frame(
+        *_checked_frame(state, image, world_from_camera, intrinsics, config, calibration, keyframe_intrinsics)
+    )
 
 
 def frame_log_likelihood(
@@ -277,8 +289,10 @@ def frame_log_likelihood(
     config: FusionConfig,
     *,
     calibration: FusionCalibration | None = None,
+    keyframe_intrinsics: Intrinsics | None = None,
 ) -> FrameLikelihood:
-    """The reference frame's photometric evidence, a ``FrameLikelihood``, that ``add_frame`` fuses.
+    """The reference frame's photometric evidence, a ``FrameLikelihood``, that ``add_frame`` fuses
+    (``intrinsics`` and ``keyframe_intrinsics`` as there).
 
     Its log l(k) is, up to a per-ray constant (fusion renormalises each ray), -SSD_k / T with the
     neutral value for invalid bins, or with ``calibration`` the weighted mixture
@@ -288,7 +302,7 @@ def frame_log_likelihood(
     (the ablations of ``python -m eval``) can share it, one cost volume per frame instead of one per
     volume."""
     return _frame_log_likelihood(
-        *_checked_frame(state, image, world_from_camera, intrinsics, config, calibration)
+        *_checked_frame(state, image, world_from_camera, intrinsics, config, calibration, keyframe_intrinsics)
     )
 
 
@@ -314,7 +328,15 @@ def fuse_frame(
 def _inlier_fraction(state, keyframe_normalised, reference_normalised, pose, intrinsics, config):
     reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
     depth = argmax_depth(state.probabilities, config)
-    ssd, ok = patch_ssd(keyframe_normalised, reference_normalised, depth, intrinsics, reference_from_keyframe)
+    keyframe_intrinsics, frame_intrinsics = intrinsics  # see _checked_frame
+    ssd, ok = patch_ssd(
+        keyframe_normalised,
+        reference_normalised,
+        depth,
+        keyframe_intrinsics,
+        reference_from_keyframe,
+        frame_intrinsics,
+    )
     return jnp.mean(ok & (ssd < config.inlier_ssd))
 
 
@@ -324,13 +346,18 @@ def inlier_fraction(
     world_from_camera,
     intrinsics: Intrinsics,
     config: FusionConfig,
+    *,
+    keyframe_intrinsics: Intrinsics | None = None,
 ) -> Float[Array, ""]:
-    """Fraction of keyframe pixels that are inliers in this frame.
+    """Fraction of keyframe pixels that are inliers in this frame (``intrinsics`` and
+    ``keyframe_intrinsics`` as in ``add_frame``).
 
     A pixel is an inlier when its current (argmax) depth projects inside the frame, in front of the
     camera, with 3x3 SSD of normalised intensities below ``config.inlier_ssd``.
     """
-    *checked, _ = _checked_frame(state, image, world_from_camera, intrinsics, config, None)
+    *checked, _ = _checked_frame(
+        state, image, world_from_camera, intrinsics, config, None, keyframe_intrinsics
+    )
     return _inlier_fraction(*checked)
 
 

@@ -34,10 +34,18 @@ _NEG = -1e30
 
 
 def warp_coordinates(
-    depth: Float[ArrayLike, "H W *D"], intrinsics: Intrinsics, reference_from_keyframe: jaxlie.SE3
+    depth: Float[ArrayLike, "H W *D"],
+    intrinsics: Intrinsics,
+    reference_from_keyframe: jaxlie.SE3,
+    reference_intrinsics: Intrinsics | None = None,
 ) -> tuple[Float[Array, "H W *D"], Float[Array, "H W *D"], Float[Array, "H W *D"]]:
     """(u, v, z): where each keyframe pixel at each of its depth hypotheses lands in the reference image,
-    and its depth there (z <= 0: behind the camera, u and v meaningless). ``depth`` is (H, W) or (H, W, D)."""
+    and its depth there (z <= 0: behind the camera, u and v meaningless). ``depth`` is (H, W) or (H, W, D).
+
+    ``intrinsics`` are the keyframe's (its rays); the reference image is projected with
+    ``reference_intrinsics`` (None: the keyframe's, one camera for both), so frames of different cameras
+    (a COLMAP model with one camera per image) compare without resampling either image."""
+    projection = intrinsics if reference_intrinsics is None else reference_intrinsics
     h, w = depth.shape[:2]
     rays = intrinsics.rays(h, w)
     rotation = reference_from_keyframe.rotation().as_matrix()
@@ -48,7 +56,7 @@ def warp_coordinates(
     rotated = [sum(rays[..., j] * rotation[i, j] for j in range(3))[(...,) + extra] for i in range(3)]
     x, y, z = (depth * rotated[i] + t[i] for i in range(3))
     safe_z = jnp.where(z > 1e-6, z, 1e-6)
-    return intrinsics.fx * x / safe_z + intrinsics.cx, intrinsics.fy * y / safe_z + intrinsics.cy, z
+    return projection.fx * x / safe_z + projection.cx, projection.fy * y / safe_z + projection.cy, z
 
 
 def patch_ssd(
@@ -57,9 +65,11 @@ def patch_ssd(
     depth: Float[ArrayLike, "H W *D"],
     intrinsics: Intrinsics,
     reference_from_keyframe: jaxlie.SE3,
+    reference_intrinsics: Intrinsics | None = None,
 ) -> tuple[Float[Array, "H W *D"], Bool[Array, "H W *D"]]:
-    """3x3 SSD between the keyframe and the reference warped at each depth hypothesis, and its validity."""
-    u, v, z = warp_coordinates(depth, intrinsics, reference_from_keyframe)
+    """3x3 SSD between the keyframe and the reference warped at each depth hypothesis, and its validity
+    (``reference_intrinsics`` as in ``warp_coordinates``)."""
+    u, v, z = warp_coordinates(depth, intrinsics, reference_from_keyframe, reference_intrinsics)
     return _patch_ssd_at(keyframe_normalised, reference_normalised, u, v, z)
 
 
@@ -102,15 +112,17 @@ def normalised_cost_volume(
     intrinsics: Intrinsics,
     reference_from_keyframe: jaxlie.SE3,
     config: FusionConfig,
+    reference_intrinsics: Intrinsics | None = None,
 ) -> tuple[Float[Array, "H W K"], Bool[Array, "H W K"]]:
-    """``photometric_cost_volume`` of already-normalised images.
+    """``photometric_cost_volume`` of already-normalised images (``reference_intrinsics`` as in
+    ``warp_coordinates``).
 
     Computed for all pixels and bins at once in (H, W, K) layout (vectorised over pixels and bins;
     building planes with vmap and transposing costs more than the whole warp on CPU). The mapper
     normalises in a separate jit: compiled together with the normalisation, XLA:CPU runs this
     kernel about 2x slower (measured at 256x192x64)."""
     grid = _bin_grid(*keyframe_normalised.shape[:2], config, keyframe_normalised.dtype)
-    u, v, z = warp_coordinates(grid, intrinsics, reference_from_keyframe)
+    u, v, z = warp_coordinates(grid, intrinsics, reference_from_keyframe, reference_intrinsics)
     return _patch_ssd_at(keyframe_normalised, reference_normalised, u, v, z)
 
 
@@ -120,11 +132,12 @@ def normalised_cost_volume_and_steps(
     intrinsics: Intrinsics,
     reference_from_keyframe: jaxlie.SE3,
     config: FusionConfig,
+    reference_intrinsics: Intrinsics | None = None,
 ) -> tuple[Float[Array, "H W K"], Bool[Array, "H W K"], Float[Array, "H W K"]]:
     """``normalised_cost_volume`` and ``epipolar_steps`` from one warp of the bin depths (both need the
     same reference coordinates of every pixel and bin)."""
     grid = _bin_grid(*keyframe_normalised.shape[:2], config, keyframe_normalised.dtype)
-    u, v, z = warp_coordinates(grid, intrinsics, reference_from_keyframe)
+    u, v, z = warp_coordinates(grid, intrinsics, reference_from_keyframe, reference_intrinsics)
     ssd, valid = _patch_ssd_at(keyframe_normalised, reference_normalised, u, v, z)
     return ssd, valid, _steps_between_bins(u, v, z)
 

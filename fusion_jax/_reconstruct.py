@@ -1,12 +1,19 @@
 """``reconstruct``: keyframe depth and uncertainty maps of a posed image sequence, and their point cloud.
 
-Arrays in, arrays out (file formats live in ``fusion_jax.data`` and the CLI in ``fusion_jax.cli``). The
-loop is the evaluation's keyframe policy without ground truth:
+Arrays in, arrays out (file formats live in ``fusion_jax.data`` and the CLI in ``fusion_jax.cli``).
+Each frame may have its own intrinsics (a COLMAP model with one camera per image): the keyframe's rays
+use its own K and each reference frame is projected with its own. Without ``views`` the loop is the
+evaluation's keyframe policy without ground truth (for a video-rate sequence):
 
     frame 0 starts a keyframe: the volume is the prior of its image;
     the first frame after a keyframe is always fused (``add_frame``);
     later frames are fused while ``inlier_fraction >= config.keyframe_inlier_fraction``; below it the
     current keyframe is finished and the frame starts a new one, prior x the old volume warped into it.
+
+(a new keyframe fuses the old volume only when both have the same intrinsics, as the warp takes one K).
+With ``views`` (``fusion_jax._views.select_views``: photo collections, SfM or COLMAP input) each
+``ViewPlan`` is a keyframe that starts from its prior and fuses exactly its reference frames, as
+multi-view stereo does.
 
 A finished keyframe (one that fused at least one frame; a last keyframe with none is left out) gives
 
@@ -14,9 +21,10 @@ A finished keyframe (one that fused at least one frame; a last keyframe with non
     std_i   = sqrt(sum_k p_ik (d_k - mean_i)^2)  (``depth_std`` of the fused volume), metres
 
 Point cloud: each kept pixel X_w = T_wc (depth K^-1 [u, v, 1]) with the keyframe image's colour and
-confidence = 1 / (1 + std) (1 for a certain pixel, 1/2 at std = 1 m). A pixel is kept when
-std <= max_std and its depth is strictly inside the bin range (a depth clipped to the range is no
-measurement). The cloud is the union of every keyframe's points (no merging of overlaps).
+confidence = 1 / (1 + std / depth) (1 for a certain pixel, 1/2 where the std equals the depth: the
+same in any units). A pixel is kept when std / depth <= max_relative_std and its depth is strictly
+inside the bin range (a depth clipped to the range is no measurement). The cloud is the union of every
+keyframe's points (no merging of overlaps).
 """
 
 from __future__ import annotations
@@ -42,6 +50,7 @@ from ._prior import Prior
 from ._regularisers import AbstractRegulariser, NormalRegulariser
 from ._solvers import AbstractExtractionSolver
 from ._uncertainty import depth_std
+from ._views import ViewPlan
 
 # (image, its intrinsics) -> Prior; a network with a canonical focal length needs the intrinsics.
 PriorFn = Callable[[Float[np.ndarray, "H W 3"], Intrinsics], Prior]
@@ -58,6 +67,11 @@ class KeyframeDepth:
     std: Float[np.ndarray, "H W"]
     converged: bool
     frames_fused: int
+    references: tuple[int, ...] = ()  # the frames fused, with ``views``; () for the sequential policy
+
+    def confidence(self) -> Float[np.ndarray, "H W"]:
+        """1 / (1 + std / depth), per pixel (see the module docstring)."""
+        return 1.0 / (1.0 + self.std / np.maximum(self.depth, 1e-12))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,6 +104,20 @@ def shipped_network_prior(
     return net.predict, config, weight, net.fusion_calibration
 
 
+def frame_intrinsics(intrinsics: Intrinsics | Sequence[Intrinsics], n: int) -> list[Intrinsics]:
+    """One ``Intrinsics`` per frame: ``intrinsics`` repeated, or the given list of n."""
+    if isinstance(intrinsics, Intrinsics):
+        return [intrinsics] * n
+    out = list(intrinsics)
+    if len(out) != n or not all(isinstance(k, Intrinsics) for k in out):
+        raise ValueError(f"intrinsics: need one Intrinsics or a list of {n} (one per frame), got {len(out)}")
+    return out
+
+
+def _same(a: Intrinsics, b: Intrinsics) -> bool:
+    return a is b or bool(np.array_equal(np.asarray(a.matrix()), np.asarray(b.matrix())))
+
+
 def _poses(poses, n: int) -> np.ndarray:
     arr = np.asarray(poses, dtype=np.float64)
     if arr.shape != (n, 4, 4) or not np.all(np.isfinite(arr)):
@@ -100,7 +128,7 @@ def _poses(poses, n: int) -> np.ndarray:
 def reconstruct(
     images: Float[np.ndarray, "N H W 3"] | Sequence[Float[np.ndarray, "H W 3"]],
     poses: Float[np.ndarray, "N 4 4"],
-    intrinsics: Intrinsics,
+    intrinsics: Intrinsics | Sequence[Intrinsics],
     prior: PriorFn | None = None,
     config: FusionConfig | None = None,
     *,
@@ -108,19 +136,22 @@ def reconstruct(
     init: Init = "argmax",
     solver: AbstractExtractionSolver = DEFAULT_SOLVER,
     calibration: FusionCalibration | None = None,
+    views: Sequence[ViewPlan] | None = None,
     progress: bool = False,
 ) -> Reconstruction:
     """Keyframe depth and std maps of N posed images (see the module docstring).
 
     images: (N, H, W, 3) float RGB in [0, 1] (or a list of (H, W, 3)) at ``config``'s resolution;
-    poses: (N, 4, 4) camera-to-world; intrinsics: of those images; prior: (image, intrinsics) -> ``Prior``
-    (None: the shipped network, see ``shipped_network_prior``); config: None is FusionConfig().
+    poses: (N, 4, 4) camera-to-world; intrinsics: of those images, one for all or a list of N;
+    prior: (image, intrinsics) -> ``Prior`` (None: the shipped network, see ``shipped_network_prior``);
+    config: None is FusionConfig().
     regulariser: an ``AbstractRegulariser`` for every keyframe (e.g. ``TVRegulariser()``) or a function
     of each keyframe's ``Prior`` (e.g. ``functools.partial(NormalRegulariser.from_prior, weight=10.0)``);
     None is the normal term on each keyframe's prior, with the network's calibrated λ when ``prior`` is
     None and the paper's 1e7 otherwise. ``regulariser`` / ``init`` / ``solver`` go to ``extract_depth``.
     calibration: the ``FusionCalibration`` of ``init_keyframe`` and ``add_frame``; None is the shipped
     network's fitted one when ``prior`` is None (as λ) and the paper's model otherwise.
+    views: the keyframes and the frames each fuses (``select_views``); None is the sequential policy.
     Needs at least 2 images.
     """
     name = "custom"
@@ -137,18 +168,20 @@ def reconstruct(
     if n < 2:
         raise ValueError(f"images: need at least 2, got {n}")
     poses = [as_pose(p, f"poses[{i}]") for i, p in enumerate(_poses(poses, n))]  # converted once each
+    ks = frame_intrinsics(intrinsics, n)
     keyframes: list[KeyframeDepth] = []
     state, index = None, 0
 
-    def keyframe_depth(state, index) -> KeyframeDepth:
+    def keyframe_depth(state, index, references=()) -> KeyframeDepth:
         reg = regulariser if isinstance(regulariser, AbstractRegulariser) else regulariser(state.prior)
-        e = extract_depth(state.probabilities, intrinsics, config, regulariser=reg, solver=solver, init=init)
+        e = extract_depth(state.probabilities, ks[index], config, regulariser=reg, solver=solver, init=init)
         return KeyframeDepth(
             index=index,
             depth=np.asarray(e.depth, np.float32),
             std=np.asarray(depth_std(state.probabilities, config), np.float32),
             converged=bool(e.converged),
             frames_fused=int(state.frames_fused),
+            references=tuple(references),
         )
 
     # A finished keyframe's extraction runs in a worker thread while the loop maps the next frames:
@@ -158,10 +191,45 @@ def reconstruct(
     workers = os.cpu_count() or 1
     pending: collections.deque = collections.deque()
 
-    def finish(pool):
+    def finish(pool, references=()):
         while len(pending) >= workers:
             keyframes.append(pending.popleft().result())
-        pending.append(pool.submit(keyframe_depth, state, index))
+        pending.append(pool.submit(keyframe_depth, state, index, references))
+
+    if views is not None:
+        plans = list(views)
+        for plan in plans:
+            if not 0 <= plan.keyframe < n or not all(
+                0 <= r < n and r != plan.keyframe for r in plan.references
+            ):
+                raise ValueError(f"views: {plan} names a frame outside 0..{n - 1} or its own keyframe")
+        with (
+            ThreadPoolExecutor(max_workers=workers) as pool,
+            tqdm(total=len(plans), desc="keyframes", unit="keyframe", disable=not progress) as bar,
+        ):
+            for plan in plans:
+                bar.update(1)
+                index = plan.keyframe
+                image = jnp.asarray(images[index], jnp.float32)
+                state = init_keyframe(
+                    image, poses[index], prior(image, ks[index]), config, calibration=calibration
+                )
+                for r in plan.references:
+                    frame = jnp.asarray(images[r], jnp.float32)
+                    state = add_frame(
+                        state,
+                        frame,
+                        poses[r],
+                        ks[r],
+                        config,
+                        calibration=calibration,
+                        keyframe_intrinsics=ks[index],
+                    )
+                if int(state.frames_fused) >= 1:
+                    finish(pool, plan.references)
+            while pending:
+                keyframes.append(pending.popleft().result())
+        return Reconstruction(keyframes, n, config, name)
 
     # The tqdm bar is closed on Ctrl-C too; the pool then waits for the (at most ``workers``) running solves.
     with (
@@ -172,27 +240,30 @@ def reconstruct(
             bar.update(1)
             image = jnp.asarray(images[i], jnp.float32)
             if state is None:
-                state = init_keyframe(
-                    image, poses[i], prior(image, intrinsics), config, calibration=calibration
-                )
+                state = init_keyframe(image, poses[i], prior(image, ks[i]), config, calibration=calibration)
                 index = i
                 continue
             if int(state.frames_fused) >= 1:
-                fraction = inlier_fraction(state, image, poses[i], intrinsics, config)
+                fraction = inlier_fraction(
+                    state, image, poses[i], ks[i], config, keyframe_intrinsics=ks[index]
+                )
                 if needs_new_keyframe(fraction, config):
                     finish(pool)
+                    same = _same(ks[index], ks[i])  # the volume warp takes one K for both keyframes
                     state = init_keyframe(
                         image,
                         poses[i],
-                        prior(image, intrinsics),
+                        prior(image, ks[i]),
                         config,
-                        previous=state,
-                        intrinsics=intrinsics,
+                        previous=state if same else None,
+                        intrinsics=ks[i] if same else None,
                         calibration=calibration,
                     )
                     index = i
                     continue
-            state = add_frame(state, image, poses[i], intrinsics, config, calibration=calibration)
+            state = add_frame(
+                state, image, poses[i], ks[i], config, calibration=calibration, keyframe_intrinsics=ks[index]
+            )
         if int(state.frames_fused) >= 1:
             finish(pool)
         while pending:
@@ -200,36 +271,42 @@ def reconstruct(
     return Reconstruction(keyframes, n, config, name)
 
 
-def keep_mask(keyframe: KeyframeDepth, config: FusionConfig, max_std: float) -> Bool[np.ndarray, "H W"]:
-    """Pixels that go into the cloud: std <= max_std, depth strictly inside (min_depth, max_depth)."""
+def keep_mask(
+    keyframe: KeyframeDepth, config: FusionConfig, max_relative_std: float
+) -> Bool[np.ndarray, "H W"]:
+    """Pixels that go into the cloud: std / depth <= max_relative_std, depth strictly inside
+    (min_depth, max_depth)."""
     d = keyframe.depth
     lo, hi = config.min_depth * (1 + 1e-4), config.max_depth * (1 - 1e-4)
-    return np.isfinite(d) & (d > lo) & (d < hi) & (keyframe.std <= max_std)
+    inside = np.isfinite(d) & (d > lo) & (d < hi)
+    return inside & (keyframe.std <= max_relative_std * np.where(inside, d, 0.0))
 
 
 def point_cloud(
     reconstruction: Reconstruction,
     images: Float[np.ndarray, "N H W 3"] | Sequence[Float[np.ndarray, "H W 3"]],
     poses: Float[np.ndarray, "N 4 4"],
-    intrinsics: Intrinsics,
+    intrinsics: Intrinsics | Sequence[Intrinsics],
     *,
-    max_std: float = float("inf"),
+    max_relative_std: float = float("inf"),
 ) -> tuple[Float[np.ndarray, "P 3"], UInt8[np.ndarray, "P 3"], Float[np.ndarray, " P"]]:
-    """World points, RGB (uint8) and confidence 1 / (1 + std) of every kept keyframe pixel."""
+    """World points, RGB (uint8) and confidence 1 / (1 + std / depth) of every kept keyframe pixel."""
     poses = _poses(poses, len(images))
+    ks = frame_intrinsics(intrinsics, len(images))
     config = reconstruction.config
-    fx, fy, cx, cy = (float(v) for v in (intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy))
     v, u = np.mgrid[0 : config.height, 0 : config.width].astype(np.float64)
     xyz, rgb, conf = [], [], []
     for kf in reconstruction.keyframes:
-        m = keep_mask(kf, config, max_std)
+        k = ks[kf.index]
+        fx, fy, cx, cy = (float(t) for t in (k.fx, k.fy, k.cx, k.cy))
+        m = keep_mask(kf, config, max_relative_std)
         d = kf.depth[m].astype(np.float64)
         cam = np.stack([(u[m] - cx) / fx * d, (v[m] - cy) / fy * d, d], axis=-1)
         pose = poses[kf.index]
         xyz.append(cam @ pose[:3, :3].T + pose[:3, 3])
         colour = np.asarray(images[kf.index], np.float32)[m]
         rgb.append(np.clip(np.round(colour * 255.0), 0, 255).astype(np.uint8))
-        conf.append(1.0 / (1.0 + kf.std[m]))
+        conf.append(kf.confidence()[m])
     if not xyz:
         return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), np.zeros(0, np.float32)
     return (
@@ -242,6 +319,7 @@ def point_cloud(
 __all__ = [
     "KeyframeDepth",
     "Reconstruction",
+    "frame_intrinsics",
     "keep_mask",
     "point_cloud",
     "reconstruct",

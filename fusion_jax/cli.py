@@ -1,14 +1,22 @@
-"""The ``fusion-jax`` console command: ``fusion-jax reconstruct IMAGES --poses POSES [options]``.
+"""The ``fusion-jax`` console command: ``fusion-jax reconstruct IMAGES [--poses POSES] [options]``.
 
-Writes into ``--out`` (all at once, through ``atomic_dir``; an error or Ctrl-C leaves it unchanged):
+IMAGES is an image folder, a DeepVideoMVS folder or a video file. Without ``--poses`` (and not a
+DeepVideoMVS folder) the poses come from pycolmap's structure from motion (``fusion_jax.data._sfm``).
+Writes into ``--out`` (all at once, through ``atomic_dir``; an error or Ctrl-C leaves it unchanged; an
+existing folder is replaced only with ``--overwrite``):
 
-    depth/<stem>.npy           float32 metres            depth/<stem>.png        uint16 millimetres
-    uncertainty/<stem>.npy     float32 std, metres       uncertainty/<stem>.png  uint16 millimetres
-    preview/<stem>.png         image | depth | std, coloured (turbo; near = red, certain = dark)
-    cloud.ply                  binary little-endian x y z, red green blue, confidence = 1 / (1 + std)
+    depth/<stem>.npy           float32, the poses' units     depth/<stem>.png        uint16, units / 1000
+    uncertainty/<stem>.npy     float32 std, same units       uncertainty/<stem>.png  uint16, units / 1000
+    preview/<stem>.png         image | depth | std, coloured (turbo), with colour scales under them
+    cloud.ply                  binary little-endian x y z, red green blue, confidence = 1 / (1 + std / depth)
+    mesh.ply                   TSDF mesh of the keyframe depth maps, vertex colours (unless --no-mesh)
+    recording.rrd              a rerun recording: cameras, images, depth, uncertainty, cloud, mesh
+    sparse/                    the SfM model (COLMAP binary), when poses came from SfM
+    frames/                    the video frames SfM used, when IMAGES is a video
     summary.json               frames, keyframes, points, timings, settings
 
-Bad input gets ``error: <one line>`` on stderr and exit code 2; Ctrl-C exit code 130.
+Bad input gets ``error: <one line>`` on stderr and exit code 2; Ctrl-C exit code 130. An empty or
+nearly empty cloud is a ``warning:`` line on stderr naming the reason and the option to change.
 """
 
 from __future__ import annotations
@@ -18,7 +26,9 @@ import dataclasses
 import functools
 import json
 import re
+import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -30,10 +40,18 @@ from ._config import FusionConfig
 from ._prior import uniform_prior
 from ._reconstruct import keep_mask, point_cloud, reconstruct, shipped_network_prior
 from ._regularisers import NormalRegulariser, TVRegulariser
-from .data import POSE_FORMATS, DataError, atomic_dir, load_posed_images
+from ._views import DEFAULT_REFERENCES, select_views
+from .data import POSE_FORMATS, DataError, atomic_dir, list_images, load_posed_images
 from .data._ply import write_ply
+from .data._sfm import CAMERA_MODES, MATCHING, resolve_matching, run_sfm
+from .data._video import is_video, video_frames
 
-DEFAULT_MAX_STD = 0.3  # metres: keeps ~70 % of the HoloLens keyframe pixels (eval.score_reconstruction)
+# std / depth: relative, so the same default holds for a model in metres or in COLMAP's arbitrary units.
+DEFAULT_MAX_STD = 0.1
+FEW_POINTS = 0.01  # a cloud with fewer than this fraction of the keyframe pixels gets a warning
+GENERIC_FOLDERS = {"images", "image", "rgb", "color", "colour", "frames", "input", "imgs", "undistorted"}
+VIEWS = ("auto", "sequence", "covisible")
+BAR = 14  # preview: rows of colour scale under the depth and std panels
 
 
 def _resolution(text: str) -> tuple[int, int]:
@@ -69,12 +87,17 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser(
         "reconstruct",
-        help="depth, uncertainty and a point cloud from a folder of posed images",
-        description="Keyframe depth and uncertainty maps and a fused point cloud of posed PNG or JPG "
-        "images (centre-cropped to 4:3, resized to 256x192). No ground truth is used.",
+        help="depth, uncertainty, a point cloud and a mesh from images or a video",
+        description="Keyframe depth and uncertainty maps, a fused point cloud, a TSDF mesh and a 3D view "
+        "of PNG or JPG images or a video (centre-cropped to 4:3, resized to 256x192). Poses from a file, "
+        "a COLMAP model, or structure from motion when none are given. No ground truth is used.",
     )
-    r.add_argument("images", help="image folder (for --format dvmvs: the DeepVideoMVS folder)")
-    r.add_argument("--poses", default=None, help="trajectory / matrices file or COLMAP text model folder")
+    r.add_argument("images", help="image folder, video file, or (for --format dvmvs) the DeepVideoMVS folder")
+    r.add_argument(
+        "--poses",
+        default=None,
+        help="trajectory / matrices file or COLMAP model folder (text or binary); none: SfM with pycolmap",
+    )
     r.add_argument(
         "--format",
         default=None,
@@ -100,37 +123,98 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--skip-unposed", action="store_true", help="leave out images with no pose (default: error)"
     )
-    r.add_argument("--out", default=None, help="output folder (default: results/reconstruction/<name>)")
+    r.add_argument("--out", default=None, help="output folder (default: results/reconstruction/<scene>)")
+    r.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     r.add_argument(
         "--max-std",
         type=_positive(float),
         default=DEFAULT_MAX_STD,
-        help=f"keep cloud points with depth std <= this, metres (default {DEFAULT_MAX_STD})",
+        help=f"keep cloud points with std / depth <= this (relative; default {DEFAULT_MAX_STD})",
     )
+    r.add_argument(
+        "--views",
+        default="auto",
+        choices=VIEWS,
+        help="keyframes and the frames each fuses: sequence (inlier policy, video-rate frames), covisible "
+        "(shared 3D points of the COLMAP / SfM model, as multi-view stereo); auto: covisible for COLMAP "
+        "and SfM input, sequence otherwise",
+    )
+    r.add_argument(
+        "--references",
+        type=_positive(int),
+        default=DEFAULT_REFERENCES,
+        help=f"--views covisible: frames fused per keyframe (default {DEFAULT_REFERENCES})",
+    )
+    r.add_argument(
+        "--matching",
+        default="auto",
+        choices=MATCHING,
+        help="SfM feature matching: auto is sequential for a video or many images, exhaustive otherwise",
+    )
+    r.add_argument(
+        "--sfm-camera",
+        default="auto",
+        choices=CAMERA_MODES,
+        help="SfM cameras: single (one for all: video), per-image, auto (COLMAP's: by size and EXIF)",
+    )
+    r.add_argument("--video-stride", type=_positive(int), default=None, help="video: every N-th frame")
+    r.add_argument(
+        "--video-fps", type=_positive(float), default=None, help="video: frames at this rate (per second)"
+    )
+    r.add_argument("--no-mesh", action="store_true", help="no mesh.ply")
+    r.add_argument(
+        "--voxel-size",
+        type=_positive(float),
+        default=None,
+        help="mesh voxel, the poses' units (default: median depth / 128, 2 cm at 2.5 m)",
+    )
+    r.add_argument(
+        "--mesh-min-confidence",
+        type=_positive(float),
+        default=None,
+        help="mesh: integrate pixels with confidence 1 / (1 + std / depth) >= this (default: the "
+        "cloud's, 1 / (1 + --max-std))",
+    )
+    r.add_argument("--no-viewer", action="store_true", help="no recording.rrd (rerun 3D view)")
     r.add_argument("--prior", default="network", choices=("network", "uniform"), help="keyframe prior")
     r.add_argument(
         "--resolution", type=_resolution, default=(256, 192), help="keyframe WIDTHxHEIGHT (default 256x192)"
     )
     r.add_argument(
-        "--max-frames", type=_positive(int), default=None, help="use only the first N posed images"
+        "--max-frames",
+        type=_positive(int),
+        default=None,
+        help="use only the first N images (video: frames after the stride), before SfM",
     )
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
 
+def scene_name(images: str | Path) -> str:
+    """The scene a path shows: a video's stem, a folder's name, or its parent's when the folder has a
+    generic name (``scene/images``, ``scene/rgb``, ``scene/dense/images`` are all ``scene``)."""
+    path = Path(images).resolve()
+    if path.is_file():
+        return path.stem
+    parts = [p for p in path.parts if p not in ("/", "")]
+    while len(parts) > 1 and (
+        parts[-1].lower() in GENERIC_FOLDERS or parts[-1].lower() in ("dense", "sparse")
+    ):
+        parts.pop()
+    return parts[-1] if parts else "scene"
+
+
 def out_dir(args) -> Path:
-    """--out, or results/reconstruction/<name of the image (or DeepVideoMVS) folder>."""
-    return (
-        Path(args.out) if args.out else Path("results") / "reconstruction" / Path(args.images).resolve().name
-    )
+    """--out, or results/reconstruction/<scene name> (``scene_name``)."""
+    return Path(args.out) if args.out else Path("results") / "reconstruction" / scene_name(args.images)
 
 
-def guess_format(images: Path, poses: str | None) -> str:
-    """dvmvs / colmap / tum / matrices from the files (see ``--format``'s help)."""
+def guess_format(images: Path, poses: str | None) -> str | None:
+    """dvmvs / colmap / tum / matrices from the files (see ``--format``'s help); None: no poses (SfM)."""
     if poses is None:
-        if all((images / n).exists() for n in ("images", "poses.txt", "K.txt")):
+        if images.is_dir() and all((images / n).exists() for n in ("images", "poses.txt", "K.txt")):
             return "dvmvs"
-        raise DataError(f"{images}: give --poses (and --format), or a DeepVideoMVS folder")
+        return None
     p = Path(poses)
     if p.is_dir():
         return "colmap"
@@ -177,8 +261,44 @@ def _colour(values: np.ndarray, lo: float, hi: float, reverse: bool) -> np.ndarr
     return cv2.applyColorMap(np.round(t * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
 
 
+def _scale_bar(width: int, lo: float, hi: float, reverse: bool, unit: str) -> np.ndarray:
+    """A BAR-row colour scale of ``_colour`` (log from lo at the left to hi at the right), labelled."""
+    values = np.exp(np.linspace(np.log(lo), np.log(hi), width))[None, :].repeat(BAR // 2, axis=0)
+    bar = np.zeros((BAR, width, 3), np.uint8)
+    bar[: BAR // 2] = _colour(values, lo, hi, reverse)
+    font, scale = cv2.FONT_HERSHEY_PLAIN, 0.6
+    left, right = f"{lo:g}", f"{hi:g} {unit}"
+    (rw, _), _ = cv2.getTextSize(right, font, scale, 1)
+    cv2.putText(bar, left, (1, BAR - 1), font, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(bar, right, (max(width - rw - 1, 0), BAR - 1), font, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    return bar
+
+
+STD_RANGE = (1e-3, 1.0)  # preview colour scale of std / depth
+
+
+def preview(image: np.ndarray, kf, config: FusionConfig, max_std: float) -> np.ndarray:
+    """image | depth | std / depth (turbo, log scales; near = red, certain = dark), pixels the cloud leaves
+    out dimmed, with a labelled colour scale under the depth and std panels."""
+    bgr = cv2.cvtColor(np.round(image * 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
+    depth = _colour(kf.depth, config.min_depth, config.max_depth, reverse=True)
+    relative = np.maximum(kf.std / np.maximum(kf.depth, 1e-12), STD_RANGE[0])
+    std = _colour(relative, *STD_RANGE, reverse=False)
+    std[~keep_mask(kf, config, max_std)] //= 3
+    w = config.width
+    bars = np.concatenate(
+        [
+            np.zeros((BAR, w, 3), np.uint8),
+            _scale_bar(w, config.min_depth, config.max_depth, True, "depth"),
+            _scale_bar(w, *STD_RANGE, False, "std/d"),
+        ],
+        axis=1,
+    )
+    return np.concatenate([np.concatenate([bgr, depth, std], axis=1), bars], axis=0)
+
+
 def write_outputs(tmp: Path, result, posed, xyz, rgb, conf, max_std: float) -> None:
-    """Every file of the output folder into ``tmp`` (the atomic_dir's temporary folder)."""
+    """The keyframe maps, previews and cloud into ``tmp`` (the atomic_dir's temporary folder)."""
     for sub in ("depth", "uncertainty", "preview"):
         (tmp / sub).mkdir()
     config = result.config
@@ -188,38 +308,140 @@ def write_outputs(tmp: Path, result, posed, xyz, rgb, conf, max_std: float) -> N
         np.save(tmp / "uncertainty" / f"{stem}.npy", kf.std)
         _imwrite(tmp / "depth" / f"{stem}.png", _png16(kf.depth))
         _imwrite(tmp / "uncertainty" / f"{stem}.png", _png16(kf.std))
-        image = cv2.cvtColor(np.round(posed.images[kf.index] * 255).astype(np.uint8), cv2.COLOR_RGB2BGR)
-        depth = _colour(kf.depth, config.min_depth, config.max_depth, reverse=True)
-        std = _colour(np.maximum(kf.std, 1e-3), 1e-2, 3.0, reverse=False)
-        std[~keep_mask(kf, config, max_std)] //= 3  # dim what the cloud leaves out
-        _imwrite(tmp / "preview" / f"{stem}.png", np.concatenate([image, depth, std], axis=1))
+        _imwrite(tmp / "preview" / f"{stem}.png", preview(posed.images[kf.index], kf, config, max_std))
     write_ply(tmp / "cloud.ply", xyz, rgb, conf)
+
+
+def _warn(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr)
+
+
+def cloud_warning(result, points: int, max_std: float) -> str | None:
+    """The reason an empty or nearly empty cloud is so, and the option to change; None if it is not."""
+    config = result.config
+    total = sum(kf.depth.size for kf in result.keyframes)
+    if points >= FEW_POINTS * total:
+        return None
+    lo, hi = config.min_depth * (1 + 1e-4), config.max_depth * (1 - 1e-4)
+    depth = np.concatenate([kf.depth.ravel() for kf in result.keyframes])
+    std = np.concatenate([kf.std.ravel() for kf in result.keyframes])
+    outside = ~((depth > lo) & (depth < hi))
+    uncertain = ~outside & (std > max_std * depth)
+    reasons = []
+    if outside.mean() > 0.5:
+        reasons.append(
+            f"{outside.mean():.0%} of the depths are at the ends of the depth range "
+            f"{config.min_depth:g}-{config.max_depth:g} (the poses' units may not be metres: give poses "
+            f"in metres)"
+        )
+    if uncertain.sum() > 0:
+        reasons.append(f"{uncertain.mean():.0%} have std / depth > {max_std:g} (raise --max-std)")
+    return f"the cloud has {points} of {total} keyframe pixels: " + "; ".join(reasons or ["no pixel kept"])
+
+
+def _intrinsics_list(k: Intrinsics) -> list[float]:
+    return [float(v) for v in (k.fx, k.fy, k.cx, k.cy)]
+
+
+def _check_out(out: Path, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise DataError(f"--out {out} is a file")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise DataError(f"{out} exists; pass --overwrite to replace it, or --out another folder")
+
+
+def _structure_from_motion(args, images: Path, work: Path) -> dict:
+    """Poses by SfM: the image folder, model and settings the load needs (``run_reconstruct``)."""
+    video = is_video(images)
+    if video:
+        image_dir = work / "frames"
+        names, rate = video_frames(
+            images, image_dir, stride=args.video_stride, fps=args.video_fps, max_frames=args.max_frames
+        )
+    else:
+        image_dir = images
+        names = [p.name for p in list_images(images)][: args.max_frames]
+        rate = None
+    matching = resolve_matching(args.matching, len(names), video)
+    camera = args.sfm_camera if args.sfm_camera != "auto" or not video else "single"
+    t0 = time.perf_counter()
+    model, registered = run_sfm(image_dir, names, work / "sfm", matching=matching, camera_mode=camera)
+    return {
+        "image_dir": image_dir,
+        "model": model,
+        "video": video,
+        "record": {
+            "images": len(names),
+            "registered": registered,
+            "matching": matching,
+            "camera_mode": camera,
+            "video_fps": rate,
+            "seconds": round(time.perf_counter() - t0, 3),
+        },
+    }
 
 
 def run_reconstruct(args) -> int:
     start = time.perf_counter()
     images = Path(args.images)
-    fmt = args.format or guess_format(images, args.poses)
+    out = out_dir(args)
+    _check_out(out, args.overwrite)
+    if not images.exists():
+        raise DataError(f"not found: {images}")
+    video = is_video(images)
+    if video and args.poses is not None:
+        raise DataError(f"{images} is a video: its poses come from SfM, so give no --poses")
+    if (args.video_stride or args.video_fps) and not video:
+        raise DataError(f"--video-stride / --video-fps apply to a video file, and {images} is not one")
+    fmt = args.format or (None if video else guess_format(images, args.poses))
     width, height = args.resolution
     config = FusionConfig(width=width, height=height)
-    posed = load_posed_images(
-        images,
-        args.poses,
-        format=fmt,
-        intrinsics=_intrinsics(args),
-        distortion=args.distortion,
-        world_to_camera=args.world_to_camera,
-        config=config,
-        skip_unposed=args.skip_unposed,
-        max_frames=args.max_frames,
-        # Only on a terminal (tqdm clears it there): a captured stderr holds just the error line.
-        progress=not args.no_progress and sys.stderr.isatty(),
-    )
-    if len(posed) < 2:
-        raise DataError(f"{images}: need at least 2 posed images, got {len(posed)}")
-    out = out_dir(args)
-    loaded = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="fusion_jax_sfm_") as work:
+        sfm = _structure_from_motion(args, images, Path(work)) if fmt is None else None
+        posed = load_posed_images(
+            images if sfm is None else sfm["image_dir"],
+            args.poses if sfm is None else sfm["model"],
+            format=fmt or "colmap",
+            intrinsics=_intrinsics(args),
+            distortion=args.distortion,
+            world_to_camera=args.world_to_camera,
+            config=config,
+            skip_unposed=args.skip_unposed or sfm is not None,
+            max_frames=args.max_frames,
+            # Only on a terminal (tqdm clears it there): a captured stderr holds just the error line.
+            progress=not args.no_progress and sys.stderr.isatty(),
+        )
+        if sfm is not None:  # frames SfM did not register are skipped and counted
+            unregistered = sfm["record"]["images"] - sfm["record"]["registered"]
+            posed = dataclasses.replace(
+                posed, dropped={"unregistered_by_sfm": unregistered} if unregistered else {}
+            )
+        if len(posed) < 2:
+            raise DataError(f"{images}: need at least 2 posed images, got {len(posed)}")
+        return _reconstruct_and_write(args, images, out, fmt or "sfm", posed, sfm, config, start)
 
+
+def _views(args, fmt: str, posed):
+    """(the --views mode used, the view plans or None)."""
+    has_points = posed.point_ids is not None and any(len(p) for p in posed.point_ids)
+    mode = args.views
+    if mode == "auto":
+        mode = "covisible" if fmt in ("colmap", "sfm") and has_points else "sequence"
+    if mode == "sequence":
+        return mode, None
+    if not has_points:
+        raise DataError("--views covisible needs a COLMAP or SfM model with 3D points; use --views sequence")
+    plans = select_views(posed.poses, posed.point_ids, posed.points_xyz, references=args.references)
+    if not plans:
+        raise DataError(
+            "--views covisible: no two frames share triangulated 3D points in the model; use --views sequence"
+        )
+    return mode, plans
+
+
+def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) -> int:
+    width, height = config.width, config.height
+    loaded = time.perf_counter()
     if args.prior == "network":
         from .network import CheckpointError
 
@@ -242,22 +464,63 @@ def run_reconstruct(args) -> int:
         regulariser, init = "tv", "expected"
         make_regulariser = TVRegulariser()
         weight = float(make_regulariser.weight)
+    views, plans = _views(args, fmt, posed)
     result = reconstruct(
         posed.images,
         posed.poses,
-        posed.intrinsics,
+        posed.frame_intrinsics,
         prior,
         config,
         regulariser=make_regulariser,
         init=init,
         calibration=calibration,
+        views=plans,
         progress=not args.no_progress,
     )
     if not result.keyframes:
         raise DataError(f"{images}: no keyframe fused a frame")
     mapped = time.perf_counter()
-    xyz, rgb, conf = point_cloud(result, posed.images, posed.poses, posed.intrinsics, max_std=args.max_std)
-    k = posed.intrinsics
+    ks = posed.frame_intrinsics
+    xyz, rgb, conf = point_cloud(result, posed.images, posed.poses, ks, max_relative_std=args.max_std)
+    warning = cloud_warning(result, len(xyz), args.max_std)
+    mesh = None
+    mesh_record = None
+    if not args.no_mesh:
+        from .data._mesh import tsdf_mesh
+
+        min_conf = args.mesh_min_confidence or 1.0 / (1.0 + args.max_std)
+        masks = [
+            keep_mask(kf, result.config, float("inf")) & (kf.confidence() >= min_conf)
+            for kf in result.keyframes
+        ]
+        if not any(m.any() for m in masks):
+            _warn(
+                f"no keyframe pixel has confidence >= {min_conf:.3g}: no mesh (lower --mesh-min-confidence)"
+            )
+        else:
+            vertices, triangles, colours, voxel = tsdf_mesh(
+                [kf.depth for kf in result.keyframes],
+                [posed.images[kf.index] for kf in result.keyframes],
+                masks,
+                [posed.poses[kf.index] for kf in result.keyframes],
+                [ks[kf.index] for kf in result.keyframes],
+                voxel_size=args.voxel_size,
+                max_depth=result.config.max_depth,
+            )
+            mesh = (vertices, triangles, colours)
+            mesh_record = {
+                "vertices": len(vertices),
+                "triangles": len(triangles),
+                "voxel_size": voxel,
+                "min_confidence": min_conf,
+            }
+            if not len(triangles):
+                _warn(
+                    f"the mesh has no triangle (voxel {voxel:.3g}): change --voxel-size or the threshold"
+                )
+    meshed = time.perf_counter()
+    shared = posed.shared_intrinsics
+    names = posed.names
     summary = {
         "images": str(images),
         "poses": None if args.poses is None else str(args.poses),
@@ -265,19 +528,25 @@ def run_reconstruct(args) -> int:
         "matched_by": posed.matched_by,
         "frames": len(posed),
         "dropped": posed.dropped,
+        "views": views,
+        "sfm": None if sfm is None else sfm["record"],
         "keyframes": [
             {
                 "index": kf.index,
-                "stem": posed.names[kf.index],
+                "stem": names[kf.index],
                 "frames_fused": kf.frames_fused,
+                "references": [names[r] for r in kf.references],
                 "converged": kf.converged,
-                "median_depth_m": float(np.median(kf.depth)),
-                "median_std_m": float(np.median(kf.std)),
+                "median_depth": float(np.median(kf.depth)),
+                "median_std": float(np.median(kf.std)),
                 "points": int(keep_mask(kf, result.config, args.max_std).sum()),
+                "intrinsics": _intrinsics_list(ks[kf.index]),
             }
             for kf in result.keyframes
         ],
         "points": len(xyz),
+        "mesh": mesh_record,
+        "warning": warning,
         "timings_s": {},
         "settings": {
             "prior": args.prior,
@@ -285,27 +554,59 @@ def run_reconstruct(args) -> int:
             "regulariser_weight": weight,
             "likelihood_calibration": "paper" if calibration is None else calibration.to_dict(),
             "init": init,
-            "max_std_m": args.max_std,
-            "confidence": "1 / (1 + std_m)",
+            "max_relative_std": args.max_std,
+            "confidence": "1 / (1 + std / depth)",
             "resolution": [width, height],
             "fit": "centre crop to the keyframe aspect ratio, then resize",
-            "crop_box": [posed.fit.x0, posed.fit.y0, posed.fit.crop_width, posed.fit.crop_height],
-            "source_size": [posed.fit.source_width, posed.fit.source_height],
-            "intrinsics": [float(v) for v in (k.fx, k.fy, k.cx, k.cy)],
-            "distortion": posed.distortion.tolist(),
+            "crop_box": [[f.x0, f.y0, f.crop_width, f.crop_height] for f in posed.fits][0]
+            if len(set(posed.fits)) == 1
+            else "per frame",
+            "source_size": [posed.fits[0].source_width, posed.fits[0].source_height]
+            if len(set(posed.fits)) == 1
+            else "per frame",
+            "intrinsics": _intrinsics_list(ks[0]) if shared else "per frame (see keyframes)",
+            "distortion": posed.distortions[0].tolist()
+            if len({tuple(d) for d in posed.distortions}) == 1
+            else "per frame",
             "config": dataclasses.asdict(result.config),
         },
     }
     with atomic_dir(out) as tmp:
         write_outputs(tmp, result, posed, xyz, rgb, conf, args.max_std)
+        if mesh is not None:
+            from .data._mesh import write_mesh_ply
+
+            write_mesh_ply(tmp / "mesh.ply", *mesh)
+        if not args.no_viewer:
+            from .data._viewer import write_recording
+
+            keyframes = [
+                {
+                    "stem": names[kf.index],
+                    "pose": posed.poses[kf.index],
+                    "intrinsics": ks[kf.index],
+                    "image": posed.images[kf.index],
+                    "depth": kf.depth,
+                    "std": kf.std,
+                }
+                for kf in result.keyframes
+            ]
+            write_recording(tmp / "recording.rrd", keyframes, (xyz, rgb), mesh)
+        if sfm is not None:
+            shutil.copytree(sfm["model"], tmp / "sparse")
+            if sfm["video"]:
+                shutil.copytree(sfm["image_dir"], tmp / "frames")
         done = time.perf_counter()
         summary["timings_s"] = {
             "load": round(loaded - start, 3),
             "reconstruct": round(mapped - loaded, 3),
-            "write": round(done - mapped, 3),
+            "mesh": round(meshed - mapped, 3),
+            "write": round(done - meshed, 3),
             "total": round(done - start, 3),
         }
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if warning:
+        _warn(warning)
     print(
         f"done: {len(result.keyframes)} keyframes from {len(posed)} frames, {len(xyz)} points "
         f"in {summary['timings_s']['total']:.1f} s; results in {out}/"

@@ -7,23 +7,21 @@ Bad input raises ``DataError`` with a one-line message naming the file or value.
 """
 
 from ._atomic import atomic_dir, atomic_file
+from ._colmap import ColmapCamera, ColmapImage, ColmapModel, read_colmap_model, write_colmap_model
 from ._download import TUM_SEQUENCES, TumSequence, resolve_tum_sequence
 from ._dvmvs import Fit, load_dvmvs, read_pose_lines
 from ._frame import DataError, Frame, Sequence
 from ._posed import (
     POSE_FORMATS,
-    ColmapCamera,
     PosedImages,
     list_images,
     load_posed_images,
-    read_colmap_cameras,
-    read_colmap_images,
-    read_colmap_model,
     read_intrinsics,
     read_tum_trajectory,
 )
 from ._scannet import load_scannet
 from ._sevenscenes import load_sevenscenes
+from ._sfm import run_sfm
 from ._synthetic import DEFAULT_EVAL_SEED, write_synthetic_sequence
 from ._targets import boundaries_from_depth, normals_from_depth
 from ._tum import (
@@ -36,6 +34,7 @@ from ._tum import (
     read_groundtruth,
     read_tum_list,
 )
+from ._video import is_video, video_frames
 
 __all__ = [
     "POSE_FORMATS",
@@ -45,9 +44,13 @@ __all__ = [
     "list_images",
     "load_dvmvs",
     "load_posed_images",
-    "read_colmap_cameras",
-    "read_colmap_images",
+    "ColmapImage",
+    "ColmapModel",
+    "is_video",
     "read_colmap_model",
+    "run_sfm",
+    "video_frames",
+    "write_colmap_model",
     "read_intrinsics",
     "read_pose_lines",
     "read_tum_trajectory",

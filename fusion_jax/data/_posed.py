@@ -9,19 +9,21 @@ R^T R = I, det R = 1, last row 0 0 0 1, within 1e-3; errors name the file and li
   span (+-0.02 s): translation interpolated linearly and rotation by slerp between the two nearest poses,
   which must be at most 0.1 s apart from the image. Otherwise by order: the i-th pose is the i-th image
   in sorted file-name order, and the counts must match.
-- ``colmap``: a COLMAP text model folder (``cameras.txt``, ``images.txt``; ``points3D.txt`` is not read).
-  ``images.txt`` holds world-to-camera poses ``QW QX QY QZ TX TY TZ`` (Hamilton, scalar first), so the
-  camera-to-world pose is [R^T | -R^T t]. Images are matched by ``NAME`` (the path relative to the
-  image folder, or else the file name). Intrinsics come from ``cameras.txt``: ``SIMPLE_PINHOLE``,
-  ``PINHOLE``, and ``SIMPLE_RADIAL``, ``RADIAL``, ``OPENCV``, ``FULL_OPENCV``, which are undistorted with
-  OpenCV before the crop (new camera matrix = K). COLMAP puts the centre of the top-left pixel at
-  (0.5, 0.5), this library at (0, 0), so cx = cx_colmap - 0.5 and cy = cy_colmap - 0.5.
+- ``colmap``: a COLMAP model folder, text or binary, read with pycolmap (``_colmap.py``; its
+  ``sparse/0`` is found too). Images are matched by ``NAME`` (the path relative to the image folder, or
+  else the file name); the folder may hold any subset of the model's images (the others are counted in
+  ``dropped["not_in_folder"]``). Each image keeps its own camera (COLMAP's default is one camera per
+  image, and ``colmap image_undistorter`` writes images of slightly different sizes): every camera model
+  COLMAP has is undistorted to a pinhole camera before the crop, and each frame carries its own fitted
+  intrinsics. COLMAP puts the centre of the top-left pixel at (0.5, 0.5), this library at (0, 0), so
+  cx = cx_colmap - 0.5 and cy = cy_colmap - 0.5.
 - ``matrices``: one flattened row-major 4x4 camera-to-world matrix per line, in sorted file-name order
   (``world_to_camera=True`` for the other convention); the counts must match.
 - ``dvmvs``: a DeepVideoMVS folder as a whole (``images/``, ``poses.txt`` as ``matrices``, ``K.txt``).
 
-Images (PNG / JPG, one size for all) are fitted to the keyframe resolution by a centre crop to its
-aspect ratio and a resize, with the intrinsics following (``Fit`` in ``_dvmvs.py``).
+Images (PNG / JPG; one size for all unless each has its own COLMAP camera) are fitted to the keyframe
+resolution by a centre crop to its aspect ratio and a resize, with the intrinsics following (``Fit`` in
+``_dvmvs.py``), frame by frame.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from tqdm import tqdm
 
 from .._camera import Intrinsics
 from .._config import FusionConfig
+from ._colmap import ColmapCamera, read_colmap_model
 from ._dvmvs import Fit, list_images, read_camera_matrix, read_pose_lines, rigid_pose
 from ._frame import DataError
 from ._io import check_max_frames, read_color, require_dir, require_file
@@ -44,15 +47,6 @@ from ._tum import MAX_DT, interpolate_pose, pose_matrix
 POSE_FORMATS = ("tum", "colmap", "matrices", "dvmvs")
 QUATERNION_NORM_TOL = 1e-2  # TUM files store 4-6 decimals
 TUM_MAX_GAP = 0.1  # s: an image's nearest trajectory pose must be this close to interpolate
-COLMAP_MODELS = {  # model -> parameter names
-    "SIMPLE_PINHOLE": ("f", "cx", "cy"),
-    "PINHOLE": ("fx", "fy", "cx", "cy"),
-    "SIMPLE_RADIAL": ("f", "cx", "cy", "k1"),
-    "RADIAL": ("f", "cx", "cy", "k1", "k2"),
-    "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
-    "FULL_OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"),
-}
-DISTORTION = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")  # OpenCV's order
 
 _DEFAULT_CONFIG = FusionConfig()  # frozen, so one shared default is safe
 
@@ -132,144 +126,75 @@ def match_tum_trajectory(
     return list(poses), "order"
 
 
-# --- COLMAP text models ---------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class ColmapCamera:
-    model: str
-    width: int
-    height: int
-    params: tuple[float, ...]
-
-    def intrinsics(self) -> tuple[Intrinsics, np.ndarray]:
-        """(pinhole intrinsics in this library's pixel convention, OpenCV distortion k1 k2 p1 p2 k3-k6)."""
-        p = dict(zip(COLMAP_MODELS[self.model], self.params, strict=True))
-        fx = p.get("fx", p.get("f"))
-        fy = p.get("fy", p.get("f"))
-        dist = np.array([p.get(name, 0.0) for name in DISTORTION])
-        return Intrinsics(fx, fy, p["cx"] - 0.5, p["cy"] - 0.5), dist
-
-
-def read_colmap_cameras(path: str | Path) -> dict[int, ColmapCamera]:
-    """``cameras.txt``: ``CAMERA_ID MODEL WIDTH HEIGHT PARAMS...`` per line."""
-    path = require_file(Path(path), "COLMAP cameras file")
-    cams = {}
-    for lineno, line in _lines(path):
-        where = f"{path}:{lineno}"
-        parts = line.split()
-        if len(parts) < 4:
-            raise DataError(f"{where}: expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]', got {line[:80]!r}")
-        model = parts[1]
-        if model not in COLMAP_MODELS:
-            raise DataError(
-                f"{where}: camera model {model} is not supported; known: {', '.join(COLMAP_MODELS)} "
-                f"(undistort the images with colmap image_undistorter for others)"
-            )
-        try:
-            cam_id, width, height = int(parts[0]), int(parts[2]), int(parts[3])
-            params = tuple(float(v) for v in parts[4:])
-        except ValueError:
-            raise DataError(
-                f"{where}: expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]', got {line[:80]!r}"
-            ) from None
-        if len(params) != len(COLMAP_MODELS[model]):
-            raise DataError(
-                f"{where}: {model} takes {len(COLMAP_MODELS[model])} parameters "
-                f"({' '.join(COLMAP_MODELS[model])}), got {len(params)}"
-            )
-        cams[cam_id] = ColmapCamera(model, width, height, params)
-    if not cams:
-        raise DataError(f"COLMAP cameras file has no cameras: {path}")
-    return cams
-
-
-def read_colmap_images(path: str | Path) -> dict[str, tuple[Float[np.ndarray, "4 4"], int]]:
-    """``images.txt``: NAME -> (camera-to-world pose, CAMERA_ID).
-
-    Two lines per image: ``IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME`` (world-to-camera), then its
-    2D points (possibly an empty line), which are skipped.
-    """
-    path = require_file(Path(path), "COLMAP images file")
-    lines = path.read_text().splitlines()
-    out = {}
-    i = 0
-    while i < len(lines):
-        line = lines[i].strip()
-        lineno = i + 1
-        i += 1
-        if not line or line.startswith("#"):
-            continue
-        i += 1  # the POINTS2D line that follows every image line
-        where = f"{path}:{lineno}"
-        parts = line.split()
-        try:
-            if len(parts) < 10:
-                raise ValueError
-            vals = np.array(parts[1:8], dtype=np.float64)
-            cam_id = int(parts[8])
-        except ValueError:
-            raise DataError(
-                f"{where}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME', got {line[:80]!r}"
-            ) from None
-        if not np.all(np.isfinite(vals)):
-            raise DataError(f"{where}: pose is not finite")
-        qw, qx, qy, qz = _unit_quaternion(vals[:4], where)
-        camera_from_world = pose_matrix(vals[4:7], np.array([qx, qy, qz, qw]))
-        world_from_camera = np.eye(4)
-        world_from_camera[:3, :3] = camera_from_world[:3, :3].T
-        world_from_camera[:3, 3] = -camera_from_world[:3, :3].T @ vals[4:7]
-        name = " ".join(parts[9:])  # COLMAP names may contain spaces
-        out[name] = (rigid_pose(world_from_camera, where), cam_id)
-    if not out:
-        raise DataError(f"COLMAP images file has no images: {path}")
-    return out
-
-
-def read_colmap_model(
-    folder: str | Path,
-) -> tuple[dict[str, tuple[np.ndarray, int]], dict[int, ColmapCamera]]:
-    """A COLMAP text model folder: (images.txt's NAME -> (camera-to-world, CAMERA_ID), cameras.txt)."""
-    root = require_dir(Path(folder), "COLMAP model")
-    if (root / "cameras.bin").is_file() and not (root / "cameras.txt").is_file():
-        raise DataError(
-            f"{root} holds a binary COLMAP model; convert it with "
-            f"'colmap model_converter --output_type TXT' first"
-        )
-    cameras = read_colmap_cameras(root / "cameras.txt")
-    images = read_colmap_images(root / "images.txt")
-    for name, (_, cam_id) in images.items():
-        if cam_id not in cameras:
-            raise DataError(f"{root / 'images.txt'}: image {name} uses camera {cam_id}, not in cameras.txt")
-    return images, cameras
-
-
 # --- loading --------------------------------------------------------------------------------------
+
+
+def _shared(values: list, what: str):
+    first = values[0]
+    for v in values[1:]:
+        if v != first:
+            raise DataError(f"the frames have different {what}: use the per-frame list")
+    return first
+
+
+def _key(k: Intrinsics) -> tuple[float, ...]:
+    return tuple(float(v) for v in (k.fx, k.fy, k.cx, k.cy))
 
 
 @dataclasses.dataclass(frozen=True)
 class PosedImages:
-    """Images fitted to the keyframe resolution, with camera-to-world poses and one set of intrinsics.
+    """Images fitted to the keyframe resolution, with camera-to-world poses and each frame's intrinsics.
 
-    images: (N, h, w, 3) float32 RGB in [0, 1]; poses: (N, 4, 4) float64 camera-to-world; intrinsics:
-    of the fitted images; names: the image file stems; fit: the crop and resize applied;
-    source_intrinsics: of the original (undistorted) images; matched_by: how poses were matched;
-    dropped: images left out (only with ``skip_unposed``), by reason.
+    images: (N, h, w, 3) float32 RGB in [0, 1]; poses: (N, 4, 4) float64 camera-to-world;
+    frame_intrinsics: of each fitted image (a COLMAP model may have one camera per image, and images of
+    different sizes); names: the image file stems; fits: each frame's crop and resize;
+    frame_source_intrinsics: of each original (undistorted) image; distortions: each frame's OpenCV
+    k1 k2 p1 p2 k3-k6 (zeros: none, or a non-OpenCV COLMAP model undistorted through pycolmap);
+    matched_by: how poses were matched; dropped: images left out, by reason (``no_pose`` only with
+    ``skip_unposed``; ``not_in_folder``: model images that are not in the folder);
+    point_ids: for COLMAP input, the ids of the model's 3D points each frame observes, and
+    points_xyz: those points' world positions by id (view selection, ``fusion_jax._views``).
+    ``intrinsics`` / ``fit`` / ``source_intrinsics`` / ``distortion``: the one all frames share.
     """
 
     images: np.ndarray
     poses: np.ndarray
-    intrinsics: Intrinsics
+    frame_intrinsics: list[Intrinsics]
     names: list[str]
     paths: list[Path]
-    fit: Fit
-    source_intrinsics: Intrinsics
-    distortion: np.ndarray
+    fits: list[Fit]
+    frame_source_intrinsics: list[Intrinsics]
+    distortions: list[np.ndarray]
     matched_by: str
     dropped: dict[str, int]
+    point_ids: list[np.ndarray] | None = None
+    points_xyz: dict[int, np.ndarray] | None = None
 
     def __len__(self) -> int:
         return len(self.names)
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        _shared([_key(k) for k in self.frame_intrinsics], "intrinsics")
+        return self.frame_intrinsics[0]
+
+    @property
+    def source_intrinsics(self) -> Intrinsics:
+        _shared([_key(k) for k in self.frame_source_intrinsics], "source intrinsics")
+        return self.frame_source_intrinsics[0]
+
+    @property
+    def fit(self) -> Fit:
+        return _shared(self.fits, "crops (image sizes)")
+
+    @property
+    def distortion(self) -> np.ndarray:
+        _shared([tuple(d) for d in self.distortions], "distortions")
+        return self.distortions[0]
+
+    @property
+    def shared_intrinsics(self) -> bool:
+        return len({_key(k) for k in self.frame_intrinsics}) == 1
 
 
 def _relative_names(paths: list[Path], root: Path) -> list[str]:
@@ -277,33 +202,22 @@ def _relative_names(paths: list[Path], root: Path) -> list[str]:
 
 
 def _colmap_poses(paths, root, model_dir):
-    images, cameras = read_colmap_model(model_dir)
+    """Each image's ColmapImage (None: not registered), the model, and how many model images are not
+    in the folder (skipped: a folder may hold any subset of a model's images)."""
+    model = read_colmap_model(model_dir)
+    images = model.images
     by_file = {}
     for name in images:
         by_file.setdefault(Path(name).name, []).append(name)
-    out, used, matched = [], set(), set()
+    out, matched = [], set()
     for rel, p in zip(_relative_names(paths, root), paths, strict=True):
         name = rel if rel in images else (by_file[p.name][0] if len(by_file.get(p.name, [])) == 1 else None)
         out.append(None if name is None else images[name])
         if name is not None:
             matched.add(name)
-            used.add(images[name][1])
-    if not used:
-        raise DataError(f"no image of {root} is in the COLMAP model {model_dir} (matched by NAME)")
-    extra = [n for n in images if n not in matched]
-    if extra:
-        raise DataError(
-            f"{Path(model_dir) / 'images.txt'} has {len(images)} poses for {len(paths)} images: "
-            f"{extra[0]} is not in {root}"
-        )
-    cams = {cameras[c] for c in used}
-    intrinsics = {(c.model, c.params) for c in cams}
-    if len(intrinsics) > 1:
-        raise DataError(
-            f"{Path(model_dir) / 'cameras.txt'}: the images use {len(intrinsics)} different cameras; "
-            f"need one set of intrinsics"
-        )
-    return [None if v is None else v[0] for v in out], next(iter(cams))
+    if not matched:
+        raise DataError(f"no image of {root} is in the COLMAP model {model.path} (matched by NAME)")
+    return out, model, len(images) - len(matched)
 
 
 def load_posed_images(
@@ -344,10 +258,13 @@ def load_posed_images(
     if poses is None:
         raise DataError(f"--format {format} needs a pose file or folder (--poses)")
     poses = Path(poses)
-    model_camera = None
     matched_by = "order"
+    model = None
+    dropped = {}
     if format == "colmap":
-        per_image, model_camera = _colmap_poses(paths, root, poses)
+        per_image, model, not_in_folder = _colmap_poses(paths, root, poses)
+        if not_in_folder:
+            dropped["not_in_folder"] = not_in_folder
         matched_by = "name"
     elif format == "tum":
         per_image, matched_by = match_tum_trajectory(paths, *read_tum_trajectory(poses), poses)
@@ -358,23 +275,27 @@ def load_posed_images(
         per_image = list(arr)
     missing = [p for p, m in zip(paths, per_image, strict=True) if m is None]
     if missing and not skip_unposed:
+        where = poses if model is None else model.path
         raise DataError(
-            f"{missing[0]}: no pose in {poses} ({len(missing)} of {len(paths)} images have none; "
+            f"{missing[0]}: no pose in {where} ({len(missing)} of {len(paths)} images have none; "
             f"pass skip_unposed / --skip-unposed to leave them out)"
         )
+    if missing:
+        dropped["no_pose"] = len(missing)
     chosen = [(p, m) for p, m in zip(paths, per_image, strict=True) if m is not None]
     if not chosen:
         raise DataError(f"no image of {root} has a pose in {poses}")
     if max_frames is not None:
         chosen = chosen[:max_frames]
 
+    # One (intrinsics, distortion or COLMAP camera) for every frame, or each COLMAP image's own camera.
     dist = np.zeros(8)
     if isinstance(intrinsics, str | Path):
         k = read_camera_matrix(intrinsics)
     elif intrinsics is not None:
         k = intrinsics
-    elif model_camera is not None:
-        k, dist = model_camera.intrinsics()
+    elif model is not None:
+        k = None  # each image's own camera
     elif format == "dvmvs":
         k = read_camera_matrix(Path(images) / "K.txt")
     else:
@@ -387,37 +308,60 @@ def load_posed_images(
             )
         dist = np.concatenate([d, np.zeros(8 - d.size)])
 
-    fit = maps = None
-    out = []
-    for p, _ in tqdm(chosen, desc="images", unit="image", disable=not progress, leave=False):
-        image = read_color(p)
-        if fit is None:
-            h0, w0 = image.shape[:2]
-            if model_camera is not None and (model_camera.width, model_camera.height) != (w0, h0):
+    maps_of: dict = {}  # one undistortion map per camera (COLMAP) or for all (others)
+
+    def camera_of(p, m, image):
+        """(source intrinsics, distortion, remap maps or None) of one image."""
+        h0, w0 = image.shape[:2]
+        if k is None:
+            cam: ColmapCamera = m.camera
+            if (cam.width, cam.height) != (w0, h0):
+                raise DataError(f"{p} is {w0}x{h0} but its COLMAP camera is {cam.width}x{cam.height}")
+            if cam not in maps_of:
+                d = cam.distortion()
+                maps_of[cam] = (cam.intrinsics(), np.zeros(8) if d is None else d, cam.undistort_maps())
+            return maps_of[cam]
+        if (w0, h0) not in maps_of:
+            if maps_of:
+                (w1, h1), _ = next(iter(maps_of.items()))
                 raise DataError(
-                    f"{p} is {w0}x{h0} but its COLMAP camera is {model_camera.width}x{model_camera.height}"
+                    f"images of mixed sizes: {p} is {w0}x{h0}, {chosen[0][0].name} is {w1}x{h1} "
+                    f"(one set of intrinsics needs one size)"
                 )
-            fit = Fit.centre_crop(w0, h0, config.width, config.height)
+            maps = None
             if np.any(dist != 0):
                 km = np.array([[float(k.fx), 0, float(k.cx)], [0, float(k.fy), float(k.cy)], [0, 0, 1]])
                 maps = cv2.initUndistortRectifyMap(km, dist, None, km, (w0, h0), cv2.CV_32FC1)
-        elif image.shape[:2] != (fit.source_height, fit.source_width):
-            raise DataError(
-                f"images of mixed sizes: {p} is {image.shape[1]}x{image.shape[0]}, "
-                f"{chosen[0][0].name} is {fit.source_width}x{fit.source_height}"
-            )
+            maps_of[(w0, h0)] = (k, dist, maps)
+        return maps_of[(w0, h0)]
+
+    out, fits, fitted_k, source_k, dists = [], [], [], [], []
+    for p, m in tqdm(chosen, desc="images", unit="image", disable=not progress, leave=False):
+        image = read_color(p)
+        kk, dd, maps = camera_of(p, m, image)
         if maps is not None:
             image = cv2.remap(image, *maps, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        fit = Fit.centre_crop(image.shape[1], image.shape[0], config.width, config.height)
         out.append(fit.color(image))
+        fits.append(fit)
+        fitted_k.append(fit.intrinsics(kk))
+        source_k.append(kk)
+        dists.append(dd)
+    point_ids = points_xyz = None
+    if model is not None:
+        point_ids = [m.point_ids for _, m in chosen]
+        points_xyz = dict(zip(model.point_ids.tolist(), model.point_xyz, strict=True))
     return PosedImages(
         images=np.stack(out),
-        poses=np.stack([m for _, m in chosen]),
-        intrinsics=fit.intrinsics(k),
+        poses=np.stack([m.world_from_camera if model is not None else m for _, m in chosen]),
+        frame_intrinsics=fitted_k,
         names=[p.stem for p, _ in chosen],
         paths=[p for p, _ in chosen],
-        fit=fit,
-        source_intrinsics=k,
-        distortion=dist,
+        fits=fits,
+        frame_source_intrinsics=source_k,
+        distortions=dists,
         matched_by=matched_by,
-        dropped={"no_pose": len(missing)} if missing else {},
+        dropped=dropped,
+        point_ids=point_ids,
+        points_xyz=points_xyz,
     )
