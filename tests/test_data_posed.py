@@ -1,4 +1,5 @@
-"""Posed image folders: the four pose formats on files written here, the crop fit's intrinsics, load_dvmvs."""
+"""Posed image folders: the four pose formats on files written here (COLMAP models both as text by hand
+and by pycolmap's own writer, text and binary), the crop fit's intrinsics, load_dvmvs."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import pytest
 
 import fusion_jax as fj
 from fusion_jax.data import (
+    ColmapCamera,
     DataError,
     Fit,
     load_dvmvs,
@@ -17,6 +19,7 @@ from fusion_jax.data import (
     read_colmap_model,
     read_pose_lines,
     read_tum_trajectory,
+    write_colmap_model,
 )
 from fusion_jax.data._tum import matrix_to_quat
 
@@ -186,9 +189,9 @@ def test_colmap_round_trip_from_a_known_trajectory(tmp_path):
     names = [f"img_{i:03d}.png" for i in range(5)]
     write_images(tmp_path / "images", names)
     model = write_colmap(tmp_path / "sparse", names, poses)
-    images, cameras = read_colmap_model(model)
+    images = read_colmap_model(model).images
     for name, c2w in zip(names, poses, strict=True):
-        np.testing.assert_allclose(images[name][0], c2w, atol=1e-9)
+        np.testing.assert_allclose(images[name].world_from_camera, c2w, atol=1e-9)
     p = load_posed_images(tmp_path / "images", model, format="colmap", config=SMALL)
     np.testing.assert_allclose(p.poses, poses, atol=1e-9)
     # COLMAP's principal point is in pixel-corner coordinates: ours is 0.5 less.
@@ -242,7 +245,7 @@ def test_colmap_opencv_is_undistorted(tmp_path):
     assert np.abs(q.images[0] - p.images[0]).max() > 1e-3
 
 
-def test_colmap_unregistered_image_is_an_error_unless_skipped(tmp_path):
+def test_colmap_unregistered_image_is_an_error_unless_skipped_and_a_subset_is_counted(tmp_path):
     poses = trajectory(3)
     names = ["a.png", "b.png", "c.png"]
     write_images(tmp_path / "images", names)
@@ -251,9 +254,41 @@ def test_colmap_unregistered_image_is_an_error_unless_skipped(tmp_path):
         load_posed_images(tmp_path / "images", model, format="colmap", config=SMALL)
     p = load_posed_images(tmp_path / "images", model, format="colmap", config=SMALL, skip_unposed=True)
     assert p.names == ["a", "b"] and p.dropped == {"no_pose": 1}
+    # A folder with a subset of the model's images: the others are skipped and counted.
     (tmp_path / "images" / "b.png").unlink()
-    with pytest.raises(DataError, match=r"images\.txt has 2 poses for 2 images: b\.png is not in"):
-        load_posed_images(tmp_path / "images", model, format="colmap", config=SMALL, skip_unposed=True)
+    q = load_posed_images(tmp_path / "images", model, format="colmap", config=SMALL, skip_unposed=True)
+    assert q.names == ["a"] and q.dropped == {"no_pose": 1, "not_in_folder": 1}
+
+
+def test_pycolmap_binary_model_one_camera_per_image_of_mixed_sizes(tmp_path):
+    """A binary model (pycolmap's writer) with one camera per image, two image sizes (as
+    image_undistorter writes) and a non-OpenCV model (FOV): each frame keeps its own intrinsics."""
+    poses = trajectory(3, seed=6)
+    write_images(tmp_path / "images", ["a.png", "b.png"])
+    write_images(tmp_path / "images", ["c.png"], size=(96, 62))
+    cameras = [
+        ColmapCamera("PINHOLE", 100, 60, (80.0, 78.0, 50.0, 30.0)),
+        ColmapCamera("SIMPLE_RADIAL", 100, 60, (82.0, 50.0, 30.0, 0.0)),
+        ColmapCamera("FOV", 96, 62, (75.0, 75.0, 48.0, 31.0, 0.3)),
+    ]
+    model = write_colmap_model(tmp_path / "sparse" / "0", ["a.png", "b.png", "c.png"], poses, cameras)
+    assert (model / "images.bin").is_file() and not (model / "images.txt").exists()
+    p = load_posed_images(tmp_path / "images", tmp_path, format="colmap", config=SMALL)  # finds sparse/0
+    np.testing.assert_allclose(p.poses, poses, atol=1e-9)
+    fx = [float(k.fx) for k in p.frame_intrinsics]
+    assert fx == pytest.approx([80.0 * 64 / 80, 82.0 * 64 / 80, 75.0 * 64 / 83], abs=1e-3)  # 83x62 crop
+    assert [f.source_width for f in p.fits] == [100, 100, 96] and not p.shared_intrinsics
+    with pytest.raises(DataError, match=r"different intrinsics"):
+        _ = p.intrinsics
+    # FOV is undistorted through pycolmap's own projection (not a crop of the raw image).
+    bgr = cv2.imread(str(tmp_path / "images" / "c.png"))
+    raw = Fit.centre_crop(96, 62, 64, 48).color(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255)
+    assert np.abs(p.images[2] - raw).mean() > 1e-2
+    # The text model of the same writer reads back the same.
+    text = write_colmap_model(tmp_path / "t", ["a.png", "b.png", "c.png"], poses, cameras, text=True)
+    assert (text / "cameras.txt").is_file()
+    q = load_posed_images(tmp_path / "images", text, format="colmap", config=SMALL)
+    np.testing.assert_allclose(q.images, p.images, atol=1e-6)
 
 
 def test_dvmvs_folder_and_load_dvmvs_ground_truth(tmp_path):
@@ -332,8 +367,8 @@ def test_bad_quaternions_and_tum_lines(tmp_path):
     with pytest.raises(DataError, match=r"t\.txt:1: expected 'timestamp tx ty tz qx qy qz qw'"):
         read_tum_trajectory(t)
     m = write_colmap(tmp_path / "m", ["a.png"], trajectory(1))
-    (m / "images.txt").write_text("1 2 0 0 0 0 0 0 1 a.png\n\n")
-    with pytest.raises(DataError, match=r"images\.txt:1: quaternion norm is 2"):
+    (m / "images.txt").write_text("1 1 0 0 a.png\n\n")
+    with pytest.raises(DataError, match=r"m: not a readable COLMAP model"):
         read_colmap_model(m)
 
 
@@ -358,9 +393,11 @@ def test_unreadable_image_mixed_sizes_unknown_format(tmp_path):
 def test_colmap_model_errors(tmp_path):
     names = ["a.png", "b.png"]
     write_images(tmp_path / "images", names)
-    m = write_colmap(tmp_path / "m", names, trajectory(2), "1 FOV 100 60 80 78 50 30 0.9")
-    with pytest.raises(DataError, match=r"cameras\.txt:2: camera model FOV is not supported"):
+    m = write_colmap(tmp_path / "m", names, trajectory(2), "1 EQUIRECTANGULAR 100 60")
+    with pytest.raises(DataError, match=r"not a readable COLMAP model|EQUIRECTANGULAR is not a perspective"):
         load_posed_images(tmp_path / "images", m, format="colmap", config=SMALL)
+    with pytest.raises(DataError, match=r"holds no COLMAP model"):
+        load_posed_images(tmp_path / "images", tmp_path / "images", format="colmap", config=SMALL)
     m = write_colmap(tmp_path / "m", names, trajectory(2), "1 PINHOLE 200 120 80 78 50 30")
     with pytest.raises(DataError, match=r"a\.png is 100x60 but its COLMAP camera is 200x120"):
         load_posed_images(tmp_path / "images", m, format="colmap", config=SMALL)

@@ -123,6 +123,15 @@ class ColmapModel:
     unregistered: int  # images of the model without a pose
 
 
+def quiet_colmap() -> None:
+    """COLMAP's glog lines off stderr (fatal only: pycolmap raises its errors as exceptions, which
+    become one DataError line), so a failed run leaves one line there."""
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 3  # glog: 0 INFO, 1 WARNING, 2 ERROR, 3 FATAL
+    pycolmap.logging.stderrthreshold = 3
+
+
 def _has_model(root: Path) -> bool:
     return all((root / f"{n}.bin").is_file() or (root / f"{n}.txt").is_file() for n in ("cameras", "images"))
 
@@ -161,6 +170,7 @@ def read_colmap_model(folder: str | Path) -> ColmapModel:
     import pycolmap
 
     root = find_model(Path(folder))
+    quiet_colmap()
     try:
         rec = pycolmap.Reconstruction(str(root))
     except Exception as e:  # pycolmap raises RuntimeError / ValueError with COLMAP's own message

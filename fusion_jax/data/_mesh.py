@@ -88,9 +88,14 @@ def tsdf_mesh(
         c = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(colour, np.float32)))
         km = o3c.Tensor(np.asarray(k.matrix(), np.float64))
         extrinsic = o3c.Tensor(np.linalg.inv(np.asarray(pose, np.float64)))  # world -> camera
-        blocks = grid.compute_unique_block_coordinates(
-            d, km, extrinsic, 1.0, float(max_depth), float(TRUNCATION_VOXELS)
-        )
+        try:
+            blocks = grid.compute_unique_block_coordinates(
+                d, km, extrinsic, 1.0, float(max_depth), float(TRUNCATION_VOXELS)
+            )
+        except RuntimeError as e:  # Open3D samples the depth map sparsely: a few kept pixels touch nothing
+            if "No block is touched" not in str(e):
+                raise
+            continue
         grid.integrate(blocks, d, c, km, km, extrinsic, 1.0, float(max_depth), float(TRUNCATION_VOXELS))
     # A voxel counts once one keyframe observed it (each integration adds weight 1).
     mesh = grid.extract_triangle_mesh(weight_threshold=0.5)

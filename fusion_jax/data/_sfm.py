@@ -12,6 +12,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+from ._colmap import quiet_colmap
 from ._frame import DataError
 
 MATCHING = ("auto", "sequential", "exhaustive")
@@ -19,14 +20,6 @@ CAMERA_MODES = ("auto", "single", "per-image")
 EXHAUSTIVE_MAX = 60  # images: beyond this, auto matching is sequential (exhaustive grows as N^2)
 SEQUENTIAL_OVERLAP = 10  # each image is matched with its 10 successors
 MIN_REGISTERED = 3
-
-
-def _quiet():
-    """COLMAP's glog lines off stderr (only errors), so a failed run leaves one line there."""
-    import pycolmap
-
-    pycolmap.logging.minloglevel = 2  # glog: 0 INFO, 1 WARNING, 2 ERROR
-    pycolmap.logging.stderrthreshold = 2
 
 
 def resolve_matching(matching: str, n: int, video: bool) -> str:
@@ -61,7 +54,7 @@ def run_sfm(
         raise DataError(
             f"{image_dir}: structure from motion needs at least {MIN_REGISTERED} images, got {len(names)}"
         )
-    _quiet()
+    quiet_colmap()
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
     database = work / "database.db"
