@@ -105,6 +105,9 @@ def score(out: Path, dvmvs: Path, names: list[str]) -> dict:
     s, r, t = umeyama(src, dst)
     result["similarity_scale"] = s
     result["camera_centre_rmse_m"] = float(np.sqrt(np.mean(np.sum((s * src @ r.T + t - dst) ** 2, axis=1))))
+    if not (out / "mesh.ply").is_file():
+        result["mesh"] = {"triangles": 0, "precision": 0.0, "recall": 0.0, "f_score": 0.0, "note": "no mesh"}
+        return result
     vertices, triangles, _ = read_mesh_ply(out / "mesh.ply")
     vertices = s * np.asarray(vertices) @ r.T + t
     k = Fit.centre_crop(540, 360, width, height).intrinsics(read_intrinsics(dvmvs / "K.txt"))

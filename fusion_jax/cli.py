@@ -507,7 +507,7 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
                 voxel_size=args.voxel_size,
                 max_depth=result.config.max_depth,
             )
-            mesh = (vertices, triangles, colours)
+            mesh = (vertices, triangles, colours) if len(triangles) else None  # no empty mesh.ply
             mesh_record = {
                 "vertices": len(vertices),
                 "triangles": len(triangles),

@@ -23,7 +23,7 @@ from _suite import sigint_for_children
 from test_data_posed import tum_line, write_colmap, write_k, write_matrices
 
 import fusion_jax as fj
-from fusion_jax.cli import main
+from fusion_jax.cli import BAR, main
 from fusion_jax.data import Fit, load_dvmvs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,9 +63,9 @@ def scene(tmp_path_factory):
     write_matrices(root / "w2c.txt", np.linalg.inv(poses))
     write_k(root / "K.txt", SOURCE_K)
     fx, fy, cx, cy = SOURCE_K
-    write_colmap(
-        root / "sparse", names, poses, f"1 PINHOLE {SOURCE[0]} {SOURCE[1]} {fx} {fy} {cx + 0.5} {cy + 0.5}"
-    )
+    camera = f"1 PINHOLE {SOURCE[0]} {SOURCE[1]} {fx} {fy} {cx + 0.5} {cy + 0.5}"
+    write_colmap(root / "sparse", names, poses, camera)
+    write_colmap(root / "sparse_missing_one", names[:-1], poses[:-1], camera)
     dv = root / "dvmvs"
     (dv / "images").mkdir(parents=True)
     for name, img in zip(names, images, strict=True):
@@ -107,7 +107,7 @@ def test_library_reconstruct_and_point_cloud_on_a_plane():
     assert kf.depth.shape == kf.std.shape == (48, 64) and isinstance(kf.converged, bool)
     assert kf.frames_fused >= 1 and np.all(kf.std >= 0) and np.all(np.isfinite(kf.std))
     assert l1_rel(kf.depth, true_depth(poses[kf.index], k)) < 0.05
-    xyz, rgb, conf = fj.point_cloud(result, arrays, poses, k, max_std=0.5)
+    xyz, rgb, conf = fj.point_cloud(result, arrays, poses, k, max_relative_std=0.25)
     assert len(xyz) > 500 and rgb.dtype == np.uint8 and np.all((conf > 0) & (conf <= 1))
     off_plane = np.abs(xyz.astype(np.float64) @ PLANE.normal - PLANE.offset)
     assert np.median(off_plane) < 0.05
@@ -178,7 +178,7 @@ def test_cli_each_pose_format(scene, tmp_path, capsys, fmt):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == N and summary["format"] == fmt.split("_")[0]
     assert summary["matched_by"] == {"tum": "timestamps", "colmap": "name"}.get(fmt, "order")
-    assert set(summary["timings_s"]) == {"load", "reconstruct", "write", "total"}
+    assert set(summary["timings_s"]) == {"load", "reconstruct", "mesh", "write", "total"}
     assert summary["settings"]["crop_box"] == [10, 0, 80, 60]
     cal = summary["settings"]["likelihood_calibration"]  # the fitted one belongs to the network's prior
     if summary["settings"]["prior"] == "uniform":
@@ -197,7 +197,7 @@ def test_cli_each_pose_format(scene, tmp_path, capsys, fmt):
         assert png.dtype == np.uint16 and np.array_equal(png, np.round(depth * 1000).astype(np.uint16))
         std_png = cv2.imread(str(out / "uncertainty" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
         assert std_png.dtype == np.uint16 and np.abs(std_png / 1000.0 - std).max() <= 5e-4
-        assert cv2.imread(str(out / "preview" / f"{stem}.png")).shape == (48, 3 * 64, 3)
+        assert cv2.imread(str(out / "preview" / f"{stem}.png")).shape == (48 + BAR, 3 * 64, 3)
         assert l1_rel(depth, true_depth(poses[kf["index"]], k)) < 0.05
     # The PLY read back with a real reader: the declared layout, the points on the plane.
     ply = plyfile.PlyData.read(str(out / "cloud.ply"))
@@ -251,6 +251,14 @@ def _bad(root: Path, tmp: Path, case: str) -> list[str]:
         return [str(images), "--poses", str(root / "c2w.txt"), "--format", "matrices", *k]
     if case == "no intrinsics":
         return [str(images), "--poses", str(root / "c2w.txt"), "--format", "matrices"]
+    if case == "empty folder":
+        (tmp / "empty").mkdir()
+        return [str(tmp / "empty"), "--poses", str(root / "c2w.txt"), *k]
+    if case == "unregistered image":
+        return [str(images), "--poses", str(root / "sparse_missing_one")]
+    if case == "video cannot be opened":
+        (tmp / "clip.mp4").write_bytes(b"not a video at all")
+        return [str(tmp / "clip.mp4")]
     if case == "bad quaternion":
         lines = (root / "traj.txt").read_text().splitlines()
         (tmp / "t.txt").write_text("\n".join(lines[:1] + ["1.1 0 0 0 0 0 0.2 1.3"] + lines[2:]) + "\n")
@@ -266,6 +274,9 @@ BAD = {
     "mixed sizes": r"images of mixed sizes: .*1\.500000\.png is 120x60, 1\.000000\.png is 100x60",
     "no intrinsics": r"--format matrices needs intrinsics",
     "bad quaternion": r"t\.txt:2: quaternion norm is 1\.315",
+    "empty folder": r"no PNG or JPG images in .*empty",
+    "unregistered image": r"1\.500000\.png: no pose in .*sparse_missing_one \(1 of 6 images have none",
+    "video cannot be opened": r"cannot open video .*clip\.mp4",
 }
 
 
@@ -277,7 +288,19 @@ def test_cli_bad_input_one_line_exit_2_output_untouched(scene, tmp_path, capsys,
     out.mkdir()
     (out / "old.txt").write_text("previous run")
     try:
-        rc = main(["reconstruct", *args, "--out", str(out), "--prior", "uniform", "--resolution", "64x48"])
+        rc = main(
+            [
+                "reconstruct",
+                *args,
+                "--out",
+                str(out),
+                "--overwrite",
+                "--prior",
+                "uniform",
+                "--resolution",
+                "64x48",
+            ]
+        )
     except SystemExit as e:  # argparse's errors
         rc = e.code
     _, err = capsys.readouterr()
@@ -295,6 +318,7 @@ def test_console_entry_interrupted_leaves_output_unchanged(scene, tmp_path):
     out.mkdir()
     (out / "old.txt").write_text("previous run")
     args = [sys.executable, "-m", "fusion_jax.cli", "reconstruct", *FORMATS["dvmvs"](root), "--out", str(out)]
+    args += ["--overwrite"]
     args += ["--prior", "uniform", "--resolution", "64x48"]
     with sigint_for_children():
         proc = subprocess.Popen(args, cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.PIPE)
@@ -336,6 +360,41 @@ def test_hololens_few_frames_against_ground_truth(shared_data, tmp_path, capsys)
     assert scores and np.mean(scores) < 0.5, scores
     ply = plyfile.PlyData.read(str(out / "cloud.ply"))
     assert len(ply["vertex"].data) == summary["points"] > 0
+
+
+def test_existing_output_needs_overwrite_and_the_default_is_named_after_the_scene(scene, tmp_path, capsys):
+    from fusion_jax.cli import scene_name
+
+    root, _, _ = scene
+    assert scene_name(root / "images") == root.name and scene_name(root / "dvmvs") == "dvmvs"
+    assert scene_name(tmp_path / "kitchen" / "dense" / "images") == "kitchen"
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "old.txt").write_text("previous run")
+    rc, _, err = run_cli([*FORMATS["dvmvs"](root), "--out", str(out)], capsys)
+    assert (
+        rc == 2
+        and err.strip() == f"error: {out} exists; pass --overwrite to replace it, or --out another folder"
+    )
+    assert sorted(os.listdir(out)) == ["old.txt"]
+
+
+def test_poses_in_other_units_warn_of_an_empty_cloud(scene, tmp_path, capsys):
+    """Poses in centimetres (x100): the scene lies beyond the 12 m depth range, the cloud is (nearly)
+    empty, and stderr says why (depths at the range's end, or all too uncertain) and what to change;
+    the run still writes its outputs (exit 0)."""
+    root, poses, _ = scene
+    scaled = poses.copy()
+    scaled[:, :3, 3] *= 100.0
+    write_matrices(tmp_path / "cm.txt", scaled)
+    out = tmp_path / "out"
+    args = [str(root / "images"), "--poses", str(tmp_path / "cm.txt"), "--intrinsics", str(root / "K.txt")]
+    rc, _, err = run_cli([*args, "--out", str(out), "--no-mesh", "--no-viewer"], capsys)
+    assert rc == 0
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("warning: the cloud has "), err
+    assert "raise --max-std" in lines[0] or "give poses in metres" in lines[0]
+    assert json.loads((out / "summary.json").read_text())["warning"] == lines[0][len("warning: ") :]
 
 
 def test_console_script_and_make_target_are_declared():

@@ -1,0 +1,181 @@
+"""`fusion-jax reconstruct` on captures as people have them: real HoloLens images with no poses (pycolmap
+SfM), the binary COLMAP model that SfM wrote (one camera per image) as --poses, a video file; the mesh
+and the rerun recording read back; per-frame intrinsics in the core; SfM failures as one line."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import plyfile
+import pytest
+from _scenes import Plane, look_pose
+
+import fusion_jax as fj
+from fusion_jax.cli import main
+from fusion_jax.data import read_colmap_model
+from fusion_jax.data._mesh import read_mesh_ply
+from fusion_jax.data._viewer import read_recording
+
+SMALL = fj.FusionConfig(width=64, height=48)
+FAST = ["--prior", "uniform", "--resolution", "64x48", "--no-progress"]
+
+
+def run(args, capsys):
+    rc = main(["reconstruct", *args, *FAST])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+@pytest.fixture(scope="module")
+def hololens_photos(shared_data, tmp_path_factory):
+    """8 HoloLens images 3 frames apart (wide baselines for a photo set), in <tmp>/office/images."""
+    root = shared_data / "hololens" / "dvmvs_000"
+    if not root.is_dir():
+        pytest.skip(f"{root} absent")
+    folder = tmp_path_factory.mktemp("photos") / "office" / "images"
+    folder.mkdir(parents=True)
+    for name in sorted(p.name for p in (root / "images").iterdir())[40:64:3]:
+        shutil.copy(root / "images" / name, folder / name)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def sfm_run(hololens_photos, tmp_path_factory):
+    """The command with no poses: SfM (one camera per image), covisibility views, mesh, recording."""
+    out = tmp_path_factory.mktemp("sfm") / "out"
+    rc = main(["reconstruct", str(hololens_photos), "--sfm-camera", "per-image", "--out", str(out), *FAST])
+    assert rc == 0
+    return out
+
+
+def test_no_poses_runs_sfm_and_every_keyframe_fuses_at_least_3_frames(sfm_run):
+    summary = json.loads((sfm_run / "summary.json").read_text())
+    assert summary["format"] == "sfm" and summary["views"] == "covisible"
+    assert summary["sfm"]["matching"] == "exhaustive" and summary["sfm"]["registered"] >= 6
+    assert summary["frames"] + summary["dropped"].get("unregistered_by_sfm", 0) == 8
+    assert summary["keyframes"] and all(kf["frames_fused"] >= 3 for kf in summary["keyframes"])
+    assert all(len(kf["references"]) == kf["frames_fused"] for kf in summary["keyframes"])
+    model = read_colmap_model(sfm_run / "sparse")  # the model is written beside the outputs, binary
+    assert (sfm_run / "sparse" / "images.bin").is_file() and len(model.images) == summary["frames"]
+    assert len({im.camera for im in model.images.values()}) == len(model.images)  # one camera per image
+
+
+def test_mesh_and_recording_read_back(sfm_run):
+    summary = json.loads((sfm_run / "summary.json").read_text())
+    vertices, triangles, colours = read_mesh_ply(sfm_run / "mesh.ply")
+    assert len(triangles) == summary["mesh"]["triangles"] > 100 and len(colours) == len(vertices)
+    assert triangles.max() < len(vertices) and colours.max() <= 1 and colours.std() > 0
+    ply = plyfile.PlyData.read(str(sfm_run / "mesh.ply"))
+    assert {"vertex", "face"} <= {e.name for e in ply.elements}
+    rec = read_recording(sfm_run / "recording.rrd")
+    assert rec["/world/cloud"]["Points3D:positions"] == summary["points"]
+    assert rec["/world/mesh"]["Mesh3D:triangle_indices"] == len(triangles)
+    for kf in summary["keyframes"]:
+        base = f"/world/keyframes/{kf['stem']}"
+        assert {"Pinhole:image_from_camera", "Image:buffer"} <= set(rec[f"{base}/image"])
+        assert (
+            "DepthImage:buffer" in rec[f"{base}/image/depth"]
+            and "DepthImage:buffer" in rec[f"{base}/uncertainty"]
+        )
+        assert "Transform3D:translation" in rec[base]
+
+
+def test_the_real_binary_model_as_poses_with_a_subset_of_its_images(
+    sfm_run, hololens_photos, tmp_path, capsys
+):
+    """The binary model SfM wrote (pycolmap's, one camera per image) as --poses, no conversion step, on a
+    folder holding a subset of its images: the rest are skipped and counted."""
+    model = read_colmap_model(sfm_run / "sparse")
+    subset = tmp_path / "subset"
+    subset.mkdir()
+    names = sorted(model.images)[:-1]
+    for name in names:
+        shutil.copy(hololens_photos / name, subset / name)
+    rc, _, err = run([str(subset), "--poses", str(sfm_run / "sparse"), "--out", str(tmp_path / "o")], capsys)
+    assert rc == 0, err
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["format"] == "colmap" and summary["frames"] == len(names)
+    assert summary["dropped"] == {"not_in_folder": 1} and summary["views"] == "covisible"
+    assert summary["settings"]["intrinsics"] == "per frame (see keyframes)"
+
+
+def test_video_file_is_sampled_then_sfm(hololens_photos, tmp_path, capsys):
+    frames = sorted(hololens_photos.iterdir())
+    video = tmp_path / "walk.avi"
+    first = cv2.imread(str(frames[0]))
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, first.shape[1::-1])
+    for f in frames:  # each photo twice: a 10 fps video whose stride-2 samples are the photos
+        writer.write(cv2.imread(str(f)))
+        writer.write(cv2.imread(str(f)))
+    writer.release()
+    out = tmp_path / "o"
+    rc, _, err = run(
+        [str(video), "--video-stride", "2", "--out", str(out), "--no-mesh", "--no-viewer"], capsys
+    )
+    assert rc == 0, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["sfm"]["images"] == len(frames) and summary["sfm"]["matching"] == "sequential"
+    assert summary["sfm"]["camera_mode"] == "single" and summary["sfm"]["video_fps"] == pytest.approx(10.0)
+    assert sorted(p.name for p in (out / "frames").iterdir())[:2] == ["frame_000000.png", "frame_000002.png"]
+    assert (out / "sparse" / "cameras.bin").is_file()
+
+
+def test_sfm_that_registers_too_few_images_is_one_line(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    folder = tmp_path / "noise"
+    folder.mkdir()
+    for i in range(4):  # unrelated noise: no two images match
+        cv2.imwrite(str(folder / f"{i}.png"), rng.integers(0, 256, size=(60, 80, 3), dtype=np.uint8))
+    out = tmp_path / "out"
+    rc, _, err = run([str(folder), "--out", str(out)], capsys)
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1, err
+    assert lines[0].startswith("error: ") and "structure from motion registered" in lines[0]
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_per_frame_intrinsics_reach_the_cost_volume():
+    """Frames of two cameras (different focal lengths and principal points) of a slanted plane: with
+    each frame's own K the keyframe depth is right; with one K for all it is not."""
+    plane = Plane(normal=(0.25, 0.0, -1.0), offset=-2.0, seed=5)
+    ks = [fj.Intrinsics(52.0, 52.0, 31.5, 23.5), fj.Intrinsics(64.0, 63.0, 33.0, 22.0)] * 3
+    poses = np.stack([look_pose((-0.04 * i, 0.01 * i, 0.0), (0.0, 0.5 * i, 0.0)) for i in range(6)])
+    images = np.stack([plane.render(p, k, 48, 64)[0] for p, k in zip(poses, ks, strict=True)])
+    truth = plane.render(poses[0], ks[0], 48, 64)[1]
+    uniform = fj.uniform_prior(SMALL)
+
+    def l1(intrinsics):
+        result = fj.reconstruct(
+            images,
+            poses,
+            intrinsics,
+            lambda i, k: uniform,
+            SMALL,
+            regulariser=fj.TVRegulariser(),
+            init="expected",
+        )
+        kf = result.keyframes[0]
+        assert kf.index == 0
+        return float(np.median(np.abs(kf.depth - truth)[4:-4, 4:-4] / truth[4:-4, 4:-4]))
+
+    own, shared = l1(ks), l1(ks[0])
+    assert own < 0.05 and shared > 2 * own, (own, shared)
+
+
+def test_views_pick_covisible_frames_not_neighbours():
+    """select_views on a model where frame order says nothing: frames 0, 2, 4 see one set of points, 1, 3,
+    5 another; each keyframe's references come from its own set."""
+    from fusion_jax._views import select_views
+
+    rng = np.random.default_rng(1)
+    xyz = {i: rng.normal(size=3) + np.array([0, 0, 5.0]) for i in range(200)}
+    poses = np.stack([np.eye(4)] * 6)
+    poses[:, 0, 3] = np.arange(6) * 0.3
+    ids = [np.arange(0, 100) if i % 2 == 0 else np.arange(100, 200) for i in range(6)]
+    plans = select_views(poses, ids, xyz, references=2)
+    assert len(plans) == 2
+    for plan in plans:
+        assert len(plan.references) == 2 and all(r % 2 == plan.keyframe % 2 for r in plan.references)
