@@ -272,7 +272,9 @@ def render(results: Path) -> str:
     if (results / "prior_comparison.json").is_file():
         lines += prior_section(json.loads((results / "prior_comparison.json").read_text()))
     for p in sorted(results.glob("reconstruction_*.json")):
-        lines += reconstruction_section(p.stem, json.loads(p.read_text()))
+        r = json.loads(p.read_text())
+        if "mean_over_keyframes" in r:  # eval.score_reconstruction's; reconstruction_colmap.json is another
+            lines += reconstruction_section(p.stem, r)
     runs = [(p.stem, json.loads(p.read_text())) for p in sorted(results.glob("bench*.json"))]
     if runs:
         lines += bench_section(runs)
