@@ -168,7 +168,7 @@ def main(argv=None) -> int:
         "--overwrite",
     ]
     runs = {
-        "colmap": [*fusion, "--poses", str(model), "--out", str(work / "out_colmap")],
+        "colmap": [*fusion, "--poses", str(model), "--skip-unposed", "--out", str(work / "out_colmap")],
         "pose_free": [
             *fusion,
             "--matching",

@@ -404,3 +404,13 @@ def test_console_script_and_make_target_are_declared():
     assert meta["project"]["scripts"]["fusion-jax"] == "fusion_jax.cli:main"
     assert any(d.startswith("plyfile") for d in meta["project"]["optional-dependencies"]["dev"])
     assert "$(BIN)/fusion-jax reconstruct $(ARGS)" in (ROOT / "Makefile").read_text()
+
+
+def test_readme_usage_block_lists_every_option():
+    from fusion_jax.cli import build_parser
+
+    sub = build_parser()._subparsers._group_actions[0].choices["reconstruct"]
+    options = [o for a in sub._actions for o in a.option_strings if o.startswith("--") and o != "--help"]
+    text = (ROOT / "README.md").read_text()
+    block = text.split(".venv/bin/fusion-jax reconstruct IMAGES", 1)[1].split("```", 1)[0]
+    assert [o for o in options if o not in block] == []

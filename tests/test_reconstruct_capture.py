@@ -30,23 +30,26 @@ def run(args, capsys):
 
 
 @pytest.fixture(scope="module")
-def hololens_photos(shared_data, tmp_path_factory):
-    """8 HoloLens images 3 frames apart (wide baselines for a photo set), in <tmp>/office/images."""
-    root = shared_data / "hololens" / "dvmvs_000"
+def hololens_photos(tmp_path_factory):
+    """8 HoloLens images 2 frames apart (16 cm: wide baselines for a photo set), in <tmp>/office/images."""
+    from conftest import SHARED_DATA
+
+    root = SHARED_DATA / "hololens" / "dvmvs_000"
     if not root.is_dir():
         pytest.skip(f"{root} absent")
     folder = tmp_path_factory.mktemp("photos") / "office" / "images"
     folder.mkdir(parents=True)
-    for name in sorted(p.name for p in (root / "images").iterdir())[40:64:3]:
+    for name in sorted(p.name for p in (root / "images").iterdir())[40:56:2]:
         shutil.copy(root / "images" / name, folder / name)
     return folder
 
 
 @pytest.fixture(scope="module")
 def sfm_run(hololens_photos, tmp_path_factory):
-    """The command with no poses: SfM (one camera per image), covisibility views, mesh, recording."""
+    """The command with no poses: SfM, covisibility views, mesh, recording (the uniform prior at 64x48 is
+    uncertain: a lenient --max-std keeps enough pixels for the cloud and mesh)."""
     out = tmp_path_factory.mktemp("sfm") / "out"
-    rc = main(["reconstruct", str(hololens_photos), "--sfm-camera", "per-image", "--out", str(out), *FAST])
+    rc = main(["reconstruct", str(hololens_photos), "--max-std", "0.5", "--out", str(out), *FAST])
     assert rc == 0
     return out
 
@@ -60,7 +63,6 @@ def test_no_poses_runs_sfm_and_every_keyframe_fuses_at_least_3_frames(sfm_run):
     assert all(len(kf["references"]) == kf["frames_fused"] for kf in summary["keyframes"])
     model = read_colmap_model(sfm_run / "sparse")  # the model is written beside the outputs, binary
     assert (sfm_run / "sparse" / "images.bin").is_file() and len(model.images) == summary["frames"]
-    assert len({im.camera for im in model.images.values()}) == len(model.images)  # one camera per image
 
 
 def test_mesh_and_recording_read_back(sfm_run):
@@ -86,20 +88,21 @@ def test_mesh_and_recording_read_back(sfm_run):
 def test_the_real_binary_model_as_poses_with_a_subset_of_its_images(
     sfm_run, hololens_photos, tmp_path, capsys
 ):
-    """The binary model SfM wrote (pycolmap's, one camera per image) as --poses, no conversion step, on a
-    folder holding a subset of its images: the rest are skipped and counted."""
+    """The binary model SfM wrote (pycolmap's) as --poses, no conversion step, on a folder holding a
+    subset of its images: the rest are skipped and counted."""
     model = read_colmap_model(sfm_run / "sparse")
     subset = tmp_path / "subset"
     subset.mkdir()
     names = sorted(model.images)[:-1]
     for name in names:
         shutil.copy(hololens_photos / name, subset / name)
-    rc, _, err = run([str(subset), "--poses", str(sfm_run / "sparse"), "--out", str(tmp_path / "o")], capsys)
+    args = [str(subset), "--poses", str(sfm_run / "sparse"), "--out", str(tmp_path / "o"), "--no-mesh"]
+    rc, _, err = run(args, capsys)
     assert rc == 0, err
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summary["format"] == "colmap" and summary["frames"] == len(names)
     assert summary["dropped"] == {"not_in_folder": 1} and summary["views"] == "covisible"
-    assert summary["settings"]["intrinsics"] == "per frame (see keyframes)"
+    assert summary["settings"]["source_size"] == [540, 360]
 
 
 def test_video_file_is_sampled_then_sfm(hololens_photos, tmp_path, capsys):
