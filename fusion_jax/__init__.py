@@ -64,9 +64,11 @@ from ._prior import Prior as Prior
 from ._prior import constant_prior as constant_prior
 from ._prior import uniform_prior as uniform_prior
 from ._reconstruct import KeyframeDepth as KeyframeDepth
+from ._reconstruct import PriorModel as PriorModel
 from ._reconstruct import Reconstruction as Reconstruction
 from ._reconstruct import point_cloud as point_cloud
 from ._reconstruct import reconstruct as reconstruct
+from ._reconstruct import shipped_network_prior as shipped_network_prior
 from ._regularisers import REGULARISERS as REGULARISERS
 from ._regularisers import AbstractRegulariser as AbstractRegulariser
 from ._regularisers import NoRegulariser as NoRegulariser

@@ -104,9 +104,7 @@ def _check_likelihood(calibration) -> AbstractLikelihood:
 
 def _check_scale_model(scale) -> AbstractScaleModel:
     if not isinstance(scale, AbstractScaleModel):
-        raise ValueError(
-            f"scale: need fj.FixedScale() or a fj.ScaleAdaptation, got {type(scale).__name__}"
-        )
+        raise ValueError(f"scale: need fj.FixedScale() or a fj.ScaleAdaptation, got {type(scale).__name__}")
     return scale
 
 
@@ -209,10 +207,11 @@ def _frame_cost_volume(state, keyframe_normalised, reference_normalised, pose, i
     """The frame's ``masked_ssd`` (one float array between the two compilations, not two) and, for a
     likelihood whose frame weight needs the parallax, its ``epipolar_steps`` from the same warp."""
     reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
-    images = (keyframe_normalised, reference_normalised, intrinsics, reference_from_keyframe, config)
+    keyframe_intrinsics, frame_intrinsics = intrinsics  # see _checked_frame
+    images = (keyframe_normalised, reference_normalised, keyframe_intrinsics, reference_from_keyframe, config)
     if not state.likelihood.needs_steps:  # a static property of the model's type
-        return masked_ssd(*normalised_cost_volume(*images)), None
-    ssd, valid, steps = normalised_cost_volume_and_steps(*images)
+        return masked_ssd(*normalised_cost_volume(*images, frame_intrinsics)), None
+    ssd, valid, steps = normalised_cost_volume_and_steps(*images, frame_intrinsics)
     return masked_ssd(ssd, valid), steps
 
 
@@ -285,14 +284,18 @@ def _frame_log_likelihood(state, keyframe_normalised, reference_normalised, pose
 _fuse_frame = jit(_fused)
 
 
-def _checked_frame(state, image, world_from_camera, intrinsics, config):
+def _checked_frame(state, image, world_from_camera, intrinsics, config, keyframe_intrinsics=None):
     """The checked arguments of a frame against a keyframe, in the order of the compiled functions:
-    (state, keyframe normalised, frame normalised, SE3 pose, intrinsics, config)."""
+    (state, keyframe normalised, frame normalised, SE3 pose, (keyframe intrinsics, frame intrinsics),
+    config); the keyframe's intrinsics are the frame's unless given."""
     check_state(state, config)
     check_intrinsics(intrinsics)
+    if keyframe_intrinsics is not None:
+        check_intrinsics(keyframe_intrinsics, "keyframe_intrinsics")
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
-    return (state, state.normalised, _normalise(image), pose, intrinsics, config)
+    ks = (intrinsics if keyframe_intrinsics is None else keyframe_intrinsics, intrinsics)
+    return (state, state.normalised, _normalise(image), pose, ks, config)
 
 
 def add_frame(
@@ -301,8 +304,13 @@ def add_frame(
     world_from_camera,
     intrinsics: Intrinsics,
     config: FusionConfig,
+    *,
+    keyframe_intrinsics: Intrinsics | None = None,
 ) -> KeyframeState:
     """Fuse one reference frame's photometric likelihood into the keyframe volume.
+
+    ``intrinsics`` are the frame's; ``keyframe_intrinsics`` the keyframe's where its camera differs
+    (None: the same camera).
 
     The frame's evidence is the keyframe's likelihood model's (``init_keyframe``'s ``calibration``):
     softmax(-SSD / T) for ``PaperLikelihood``, or a ``FusionCalibration``'s tempered, outlier-robust
@@ -311,7 +319,9 @@ def add_frame(
 
     The same as ``fuse_frame(state, frame_log_likelihood(state, ...), config)``, in one compilation
     fewer."""
-    return _add_frame(*_checked_frame(state, image, world_from_camera, intrinsics, config))
+    return _add_frame(
+        *_checked_frame(state, image, world_from_camera, intrinsics, config, keyframe_intrinsics)
+    )
 
 
 def frame_log_likelihood(
@@ -320,8 +330,11 @@ def frame_log_likelihood(
     world_from_camera,
     intrinsics: Intrinsics,
     config: FusionConfig,
+    *,
+    keyframe_intrinsics: Intrinsics | None = None,
 ) -> FrameLikelihood:
-    """The reference frame's photometric evidence, a ``FrameLikelihood``, that ``add_frame`` fuses.
+    """The reference frame's photometric evidence, a ``FrameLikelihood``, that ``add_frame`` fuses
+    (``intrinsics`` and ``keyframe_intrinsics`` as there).
 
     Its log l(k) is, up to a per-ray constant (fusion renormalises each ray), -SSD_k / T with the
     neutral value for invalid bins, or with a ``FusionCalibration`` the weighted mixture
@@ -330,7 +343,9 @@ def frame_log_likelihood(
     likelihood model and the count n of frames it has fused: volumes of one keyframe that fused the same
     frames (the ablations of ``python -m eval``) can share it, one cost volume per frame instead of one
     per volume."""
-    return _frame_log_likelihood(*_checked_frame(state, image, world_from_camera, intrinsics, config))
+    return _frame_log_likelihood(
+        *_checked_frame(state, image, world_from_camera, intrinsics, config, keyframe_intrinsics)
+    )
 
 
 def fuse_frame(
@@ -370,7 +385,15 @@ def prior_volume(state: KeyframeState) -> Float[Array, "H W K"]:
 def _inlier_fraction(state, keyframe_normalised, reference_normalised, pose, intrinsics, config):
     reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
     depth = argmax_depth(state.probabilities, config)
-    ssd, ok = patch_ssd(keyframe_normalised, reference_normalised, depth, intrinsics, reference_from_keyframe)
+    keyframe_intrinsics, frame_intrinsics = intrinsics  # see _checked_frame
+    ssd, ok = patch_ssd(
+        keyframe_normalised,
+        reference_normalised,
+        depth,
+        keyframe_intrinsics,
+        reference_from_keyframe,
+        frame_intrinsics,
+    )
     return jnp.mean(ok & (ssd < config.inlier_ssd))
 
 
@@ -380,13 +403,18 @@ def inlier_fraction(
     world_from_camera,
     intrinsics: Intrinsics,
     config: FusionConfig,
+    *,
+    keyframe_intrinsics: Intrinsics | None = None,
 ) -> Float[Array, ""]:
-    """Fraction of keyframe pixels that are inliers in this frame.
+    """Fraction of keyframe pixels that are inliers in this frame (``intrinsics`` and
+    ``keyframe_intrinsics`` as in ``add_frame``).
 
     A pixel is an inlier when its current (argmax) depth projects inside the frame, in front of the
     camera, with 3x3 SSD of normalised intensities below ``config.inlier_ssd``.
     """
-    return _inlier_fraction(*_checked_frame(state, image, world_from_camera, intrinsics, config))
+    return _inlier_fraction(
+        *_checked_frame(state, image, world_from_camera, intrinsics, config, keyframe_intrinsics)
+    )
 
 
 def needs_new_keyframe(fraction, config: FusionConfig) -> bool:
