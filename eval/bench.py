@@ -152,6 +152,9 @@ def main(argv=None) -> int:
         "--checkpoint", default=None, help="prior network checkpoint (default: the shipped one)"
     )
     args = parser.parse_args(argv)
+    from fusion_jax.data._xla_cache import enable_persistent_cache
+
+    enable_persistent_cache()
     config = fj.FusionConfig()
 
     folder = write_synthetic_sequence(

@@ -155,6 +155,9 @@ def _dropped_text(dropped: dict[str, int]) -> str:
 
 def main(argv=None) -> int:
     args = _parse(argv)
+    from fusion_jax.data._xla_cache import enable_persistent_cache
+
+    enable_persistent_cache()
     if args.path is not None and args.seq is not None:
         print("error: give --seq or --path, not both", file=sys.stderr)
         return 2

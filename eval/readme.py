@@ -107,15 +107,24 @@ def claims(m: dict) -> list[str]:
     """Whether the fused volume beats both inputs (the fusion's claims), from one run's Table 1 and 4."""
     rows = m["fusion"]
     lines = []
+    # The fused volume's inputs: the network (and its scale-adapted prior, where the run has it) and the
+    # photometric evidence.
+    inputs = [
+        ("network", "Network"),
+        ("network_scaled", "Network scale-adapted"),
+        ("photometric", "Photometric"),
+    ]
+    inputs = [(s, label) for s, label in inputs if s in rows]
     for key, label in (("l1_rel", "L1-rel"), ("l2_rel", "L2-rel"), ("rmse", "RMSE"), ("nll", "NLL")):
-        vals = {s: rows[s].get(key) for s in SYSTEMS}
+        vals = {s: rows[s].get(key) for s in [*SYSTEMS, *(s for s, _ in inputs)]}
         if any(v is None for v in vals.values()):
             continue
-        best_input = min(vals["network"], vals["photometric"])
+        best_input = min(vals[s] for s, _ in inputs)
         ok = vals["fused"] < best_input if key == "nll" else vals["fused"] <= best_input
+        named = ", ".join(f"{lab} {vals[s]:.3f}" for s, lab in inputs)
         lines.append(
-            f"- {label}: Fused {vals['fused']:.3f} {'<' if key == 'nll' else '<='} min(Network "
-            f"{vals['network']:.3f}, Photometric {vals['photometric']:.3f}): **{'yes' if ok else 'no'}**"
+            f"- {label}: Fused {vals['fused']:.3f} {'<' if key == 'nll' else '<='} min({named}): "
+            f"**{'yes' if ok else 'no'}**"
         )
     fused = rows["fused"]
     for key, nominal in (("coverage50", 0.5), ("coverage90", 0.9)):
@@ -254,6 +263,33 @@ def calibration_section(c: dict) -> list[str]:
     return lines + [""]
 
 
+def scale_section(c: dict) -> list[str]:
+    """The scale-adaptive prior's fit (``python -m train.calibrate_scale --report``) on non-TUM sources."""
+    f = c["fitted"]
+    lines = [
+        "### The prior's scale (`python -m train.calibrate_scale`)",
+        "",
+        *provenance_lines("scale_calibration.json", c),
+        f"Fitted on {', '.join(c['score']['per_source'])} (never TUM): sigma_0 = {f['prior_std']:.3f} (from "
+        f"{', '.join(c['sigma0_from'])}), keyframe_std sigma_u = {f['keyframe_std']:.3g}, "
+        f"evidence_weight eta = {f['evidence_weight']:.3g}. Per source, the estimated log scale of each "
+        "keyframe against the "
+        "oracle log(median GT / median network depth), for the stored estimator (q = the network's own "
+        "distribution) and the compared one (q = the calibration's tempered prior):",
+        "",
+        "| source | keyframes | q | RMS log error | unadapted | mean error | correlation | log predictive |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for label, v in c["variants"].items():
+        for name, r in v["score"]["per_source"].items():
+            lines.append(
+                f"| {name} | {r['keyframes']} | {label} (eta {v['evidence_weight']:.3g}, sigma_u "
+                f"{v['keyframe_std']:.3g}) | {r['rms_log_error']:.3f} | {r['rms_log_error_unadapted']:.3f} | "
+                f"{r['mean_log_error']:+.3f} | {r['correlation']:.2f} | {r['log_predictive']:.3f} |"
+            )
+    return [*lines, ""]
+
+
 def warp_section(w: dict) -> list[str]:
     """The warp weight gamma fitted by ``train.calibrate_fusion --warp-only`` on keyframe pairs."""
     nll = {k: w[k]["fused"] for k in ("heldout_nll_without_warping", "heldout_nll_warp_weight_1")}
@@ -303,7 +339,7 @@ def render(results: Path) -> str:
             "that made it)"
         )
     lines = [BEGIN, ""]
-    special = {"prior_comparison.json", "calibration.json", "calibration_warp.json"}
+    special = {"prior_comparison.json", "calibration.json", "calibration_warp.json", "scale_calibration.json"}
     evals = [
         p
         for p in sorted(results.glob("*.json"))
@@ -317,6 +353,8 @@ def render(results: Path) -> str:
         lines += calibration_section(json.loads((results / "calibration.json").read_text()))
     if (results / "calibration_warp.json").is_file():
         lines += warp_section(json.loads((results / "calibration_warp.json").read_text()))
+    if (results / "scale_calibration.json").is_file():
+        lines += scale_section(json.loads((results / "scale_calibration.json").read_text()))
     if (results / "prior_comparison.json").is_file():
         lines += prior_section(json.loads((results / "prior_comparison.json").read_text()))
     for p in sorted(results.glob("reconstruction_*.json")):

@@ -203,7 +203,7 @@ class _Keyframe:
         self.scale_model = scale = prior_source.scale_model
         # The sequence's running scale estimate lives in the fused chain; the no-warp ablation gets it too
         # (it leaves out the warped volume, not what the sequence taught about the prior's scale).
-        handed = None if previous is None else scale.handover(previous.states["fused"].scale)
+        handed = None if previous is None else fj.sequence_scale(previous.states["fused"])
         self.states = {
             "network": fj.init_keyframe(image, pose, prior, config, calibration=cal),
             "photometric": self._warped_start(
@@ -211,7 +211,7 @@ class _Keyframe:
             ),
             "fused": self._warped_start("fused", prior, previous, warp, scale),
             "fused_nowarp": fj.init_keyframe(
-                image, pose, prior, config, calibration=cal, scale=scale, scale_prior=handed
+                image, pose, prior, config, calibration=cal, scale=scale, scale_sequence=handed
             ),
         }
         if constant is not None:

@@ -46,6 +46,7 @@ from ._mapper import init_keyframe as init_keyframe
 from ._mapper import inlier_fraction as inlier_fraction
 from ._mapper import needs_new_keyframe as needs_new_keyframe
 from ._mapper import prior_volume as prior_volume
+from ._mapper import sequence_scale as sequence_scale
 from ._newton import AbstractCoupling as AbstractCoupling
 from ._newton import StencilQuasiNewton as StencilQuasiNewton
 from ._occupancy import distribution_to_occupancy as distribution_to_occupancy

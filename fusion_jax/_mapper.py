@@ -46,7 +46,8 @@ class KeyframeState(eqx.Module):
     scale ``scale.factor``; ``warped_log``: ``likelihood.warped_log`` of the previous keyframe's volume
     warped into this one (0 for none); ``evidence``: the sum of the fused frames' weighted
     log-likelihoods (its largest value per ray is 0). ``scale`` is the posterior of log s after the
-    frames fused so far, ``scale_prior`` its prior (from the sequence's previous keyframe);
+    frames fused so far, ``scale_prior`` its prior, made from ``scale_sequence``, the sequence's belief
+    about its scale before this keyframe (``sequence_scale(state)`` is the belief after it);
     ``likelihood`` and ``scale_model`` are the keyframe's models, which every later call uses.
     ``normalised`` is ``normalise_image(image)``, computed once: every frame's cost volume and inlier test
     compare against it."""
@@ -62,6 +63,7 @@ class KeyframeState(eqx.Module):
     evidence: Float[Array, "H W K"]
     scale: ScaleEstimate
     scale_prior: ScaleEstimate
+    scale_sequence: ScaleEstimate
     likelihood: AbstractLikelihood
     scale_model: AbstractScaleModel
 
@@ -137,7 +139,8 @@ def _volume(prior_log, warped_log, evidence):
 
 
 @jit
-def _init_keyframe(image, normalised, pose, prior, config, previous, intrinsics, likelihood, scale, estimate):
+def _init_keyframe(image, normalised, pose, prior, config, previous, intrinsics, likelihood, scale, sequence):
+    estimate = scale.keyframe_prior(sequence)
     prior_log = _scaled_prior_log(prior, estimate, likelihood, scale, config)
     if previous is None:
         warped_log = jnp.zeros_like(prior_log)
@@ -158,6 +161,7 @@ def _init_keyframe(image, normalised, pose, prior, config, previous, intrinsics,
         evidence,
         estimate,
         estimate,
+        sequence,
         likelihood,
         scale,
     )
@@ -173,7 +177,7 @@ def init_keyframe(
     intrinsics: Intrinsics | None = None,
     calibration: AbstractLikelihood = PAPER_LIKELIHOOD,
     scale: AbstractScaleModel = FIXED_SCALE,
-    scale_prior: ScaleEstimate | None = None,
+    scale_sequence: ScaleEstimate | None = None,
 ) -> KeyframeState:
     """A new keyframe: the prior, fused with the previous keyframe's warped volume when one is given.
 
@@ -181,9 +185,10 @@ def init_keyframe(
     ``PaperLikelihood()`` (the default: the paper's raw prior and plain products) or a fitted
     ``FusionCalibration`` (tempered prior, warp weight gamma, calibrated frames).
     ``scale``: ``FixedScale()`` (the default: the network's scale) or a ``ScaleAdaptation``, whose
-    estimate of the prior's scale each fused frame updates. ``scale_prior``: the belief about log s
-    before any frame; None is ``scale.handover(previous.scale)`` (the sequence's running estimate) with a
-    previous keyframe and ``scale.initial()`` without."""
+    estimate of the prior's scale each fused frame updates. ``scale_sequence``: the sequence's belief
+    about its scale log s, which the keyframe's prior on log s is made from; None is
+    ``sequence_scale(previous)`` (the running estimate, updated with the previous keyframe's evidence)
+    with a previous keyframe and ``scale.initial()`` without."""
     image = _check_image(image, "image", config)
     pose = as_pose(world_from_camera, "world_from_camera")
     prior = _check_prior(prior, config)
@@ -194,12 +199,25 @@ def init_keyframe(
         check_intrinsics(intrinsics)
     likelihood = _check_likelihood(calibration)
     scale = _check_scale_model(scale)
-    if scale_prior is None:
-        scale_prior = scale.initial() if previous is None else scale.handover(previous.scale)
-    estimate = _check_estimate(scale_prior, "scale_prior")
+    if scale_sequence is None:
+        scale_sequence = scale.initial() if previous is None else sequence_scale(previous)
+    sequence = _check_estimate(scale_sequence, "scale_sequence")
     return _init_keyframe(
-        image, _normalise(image), pose, prior, config, previous, intrinsics, likelihood, scale, estimate
+        image, _normalise(image), pose, prior, config, previous, intrinsics, likelihood, scale, sequence
     )
+
+
+@jit
+def _sequence_scale(state):
+    return state.scale_model.update_sequence(state.scale_sequence, state.scale_prior, state.scale)
+
+
+def sequence_scale(state: KeyframeState) -> ScaleEstimate:
+    """The sequence's belief about its scale log s after this keyframe's evidence: what the next
+    keyframe's prior on its scale is made from (``init_keyframe`` hands it over with ``previous``)."""
+    if not isinstance(state, KeyframeState):
+        raise ValueError(f"state: need a fusion_jax.KeyframeState, got {type(state).__name__}")
+    return _sequence_scale(state)
 
 
 @jit
@@ -244,7 +262,7 @@ def _fused(state, likelihood, config):
     scale, prior_log = state.scale, state.prior_log
     if state.scale_model.adapts:
         scale = state.scale_model.estimate(
-            _network_distribution(state.prior), evidence, state.scale_prior, state.likelihood, config
+            _network_distribution(state.prior), evidence, state.scale_prior, config
         )
         prior_log = _scaled_prior_log(state.prior, scale, state.likelihood, state.scale_model, config)
     return eqx.tree_at(
@@ -426,6 +444,7 @@ __all__ = [
     "FrameLikelihood",
     "KeyframeState",
     "prior_volume",
+    "sequence_scale",
     "add_frame",
     "inlier_fraction",
     "init_keyframe",

@@ -45,7 +45,7 @@ from ._camera import Intrinsics, as_pose
 from ._config import FusionConfig
 from ._extraction import DEFAULT_SOLVER, Init, extract_depth
 from ._likelihood import PAPER_LIKELIHOOD, AbstractLikelihood
-from ._mapper import add_frame, init_keyframe, inlier_fraction, needs_new_keyframe
+from ._mapper import add_frame, init_keyframe, inlier_fraction, needs_new_keyframe, sequence_scale
 from ._prior import Prior
 from ._regularisers import AbstractRegulariser, NormalRegulariser
 from ._scale import FIXED_SCALE, AbstractScaleModel
@@ -227,7 +227,7 @@ def reconstruct(
                 index = plan.keyframe
                 image = jnp.asarray(images[index], jnp.float32)
                 # No warp between a collection's keyframes, but its scale is the scene's: hand it on.
-                handed = None if state is None else scale.handover(state.scale)
+                handed = None if state is None else sequence_scale(state)
                 state = init_keyframe(
                     image,
                     poses[index],
@@ -235,7 +235,7 @@ def reconstruct(
                     config,
                     calibration=calibration,
                     scale=scale,
-                    scale_prior=handed,
+                    scale_sequence=handed,
                 )
                 for r in plan.references:
                     frame = jnp.asarray(images[r], jnp.float32)
@@ -276,7 +276,7 @@ def reconstruct(
                         intrinsics=ks[i] if same else None,
                         calibration=calibration,
                         scale=scale,
-                        scale_prior=scale.handover(state.scale),
+                        scale_sequence=sequence_scale(state),
                     )
                     index = i
                     continue

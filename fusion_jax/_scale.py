@@ -5,11 +5,13 @@ scale of a new one wrong by tens of percent (on TUM fr1 the expected depth is 1.
 unseen HoloLens scene 1.4x too near), while the photometric evidence is metric, because the poses are.
 So the keyframe's prior is the network's distribution for depth s d,
 
-    q_s(k) = prior_log( scale_depth_distribution(p_net, s) )(k)       (a shift by log s in log-depth)
+    q_s(k) = scale_depth_distribution(p_net, s)(k)                    (a shift by log s in log-depth)
 
-and t = log s gets a Gaussian prior N(m, sigma^2) (for the first keyframe m = 0, sigma = ``prior_std``;
-for the next ones the running estimate of the sequence, below) and the marginal likelihood of the frames'
-evidence L(k) = exp(E(k)), E the sum of the fused frames' weighted log-likelihoods of each ray r:
+(the volume's prior factor is the likelihood model's ``prior_log`` of it, e.g. the calibration's
+tempered prior), and t = log s gets a Gaussian prior N(m, sigma^2) (for the first keyframe m = 0,
+sigma = ``prior_std``; for the next ones the running estimate of the sequence, below) and the marginal
+likelihood of the frames' evidence L(k) = exp(E(k)), E the sum of the fused frames' weighted
+log-likelihoods (their parallax weights included) of each ray r:
 
     J(t) = (eta / N) sum_r log sum_k q_t(k) L_r(k)  -  (t - m)^2 / (2 sigma^2)
 
@@ -28,8 +30,11 @@ linearly between two bins, so J ripples with period one bin width), and a quadra
 ripples where a Newton step would stop in one. The grids' positions
 carry no gradient; the weights do, so the mean is differentiable in the prior, the evidence and eta.
 
-Between keyframes the scene and the camera keep their scale: the next keyframe's prior is the last
-posterior, widened by ``drift_std`` (a random walk of log s: a Kalman filter over the sequence).
+Between keyframes the scene and the camera keep their scale, but the network's error also differs from
+view to view: t_k = c + u_k, with the sequence's scale c ~ N(0, sigma_0^2) and u_k ~ N(0, sigma_u^2).
+Each keyframe's prior is N(c_hat, var_c + sigma_u^2), from the sequence's belief (c_hat, var_c); once
+the keyframe is finished, its evidence alone (its posterior divided by its prior, a Gaussian) updates
+that belief, so c's belief narrows as the sequence goes on (a conjugate filter, without drift).
 """
 
 from __future__ import annotations
@@ -154,15 +159,31 @@ def estimate_prior_scale(
     return ScaleEstimate(mean, jnp.sqrt(var + jnp.square(spacing) / 12.0))
 
 
+def _evidence_alone(prior: ScaleEstimate, posterior: ScaleEstimate) -> tuple[Array, Array]:
+    """(mean, precision) of the Gaussian evidence that turned ``prior`` into ``posterior`` (division of
+    Gaussians); no evidence (precision 0) where the posterior is not narrower than the prior."""
+    p_post = 1.0 / jnp.square(jnp.maximum(posterior.std, 1e-6))
+    p_prior = 1.0 / jnp.square(jnp.maximum(prior.std, 1e-6))
+    precision = jnp.maximum(p_post - p_prior, 0.0)
+    mean = (posterior.mean * p_post - prior.mean * p_prior) / jnp.maximum(precision, 1e-12)
+    return jnp.where(precision > 0, mean, prior.mean), precision
+
+
 class AbstractScaleModel(eqx.Module):
-    """How a keyframe's prior gets its scale: ``initial`` (the first keyframe's belief), ``handover`` (the
-    next keyframe's belief from this one's posterior) and ``estimate`` (the posterior after evidence)."""
+    """How a keyframe's prior gets its scale. The sequence has a belief about its scale (``initial``
+    before any keyframe, ``update_sequence`` after each); a keyframe's prior on its t = log s is
+    ``keyframe_prior`` of it, and ``estimate`` its posterior after the keyframe's evidence."""
 
     @abc.abstractmethod
     def initial(self) -> ScaleEstimate: ...
 
     @abc.abstractmethod
-    def handover(self, estimate: ScaleEstimate) -> ScaleEstimate: ...
+    def keyframe_prior(self, sequence: ScaleEstimate) -> ScaleEstimate: ...
+
+    @abc.abstractmethod
+    def update_sequence(
+        self, sequence: ScaleEstimate, prior: ScaleEstimate, posterior: ScaleEstimate
+    ) -> ScaleEstimate: ...
 
     @abc.abstractmethod
     def estimate(
@@ -170,7 +191,6 @@ class AbstractScaleModel(eqx.Module):
         probabilities: Float[Array, "*shape K"],
         evidence: Float[Array, "*shape K"],
         prior: ScaleEstimate,
-        likelihood: AbstractLikelihood,
         config: FusionConfig,
     ) -> ScaleEstimate: ...
 
@@ -186,10 +206,13 @@ class FixedScale(AbstractScaleModel):
     def initial(self):
         return ScaleEstimate(0.0, 0.0)
 
-    def handover(self, estimate):
-        return estimate
+    def keyframe_prior(self, sequence):
+        return sequence
 
-    def estimate(self, probabilities, evidence, prior, likelihood, config):
+    def update_sequence(self, sequence, prior, posterior):
+        return sequence
+
+    def estimate(self, probabilities, evidence, prior, config):
         return prior
 
     @property
@@ -198,22 +221,25 @@ class FixedScale(AbstractScaleModel):
 
 
 class ScaleAdaptation(AbstractScaleModel):
-    """The scale-adaptive prior (module docstring). ``prior_std``: sigma of the first keyframe's t;
-    ``drift_std``: how much t may change between keyframes; ``evidence_weight``: eta. Float leaves (a
-    sweep or a fit never recompiles); ``grid_size``, ``levels`` and ``ray_stride`` are static."""
+    """The scale-adaptive prior (module docstring): a sequence scale c ~ N(0, ``prior_std``^2) that a
+    camera and a scene keep, and each keyframe's t = c + u, u ~ N(0, ``keyframe_std``^2) (the network's
+    error differs from view to view); ``evidence_weight`` is eta. The sequence's belief about c gathers
+    every finished keyframe's evidence (a conjugate Gaussian update with the keyframe's evidence alone,
+    ``update_sequence``), so it settles as the sequence goes on instead of drifting. Float leaves (a fit
+    never recompiles); ``grid_size``, ``levels`` and ``ray_stride`` are static."""
 
     prior_std: Float[Array, ""]
-    drift_std: Float[Array, ""]
+    keyframe_std: Float[Array, ""]
     evidence_weight: Float[Array, ""]
     grid_size: int = eqx.field(static=True)
     levels: int = eqx.field(static=True)
     ray_stride: int = eqx.field(static=True)
 
     def __init__(
-        self, prior_std=0.3, drift_std=0.05, evidence_weight=100.0, grid_size=11, levels=3, ray_stride=6
+        self, prior_std=0.3, keyframe_std=0.2, evidence_weight=10.0, grid_size=11, levels=3, ray_stride=6
     ):
         self.prior_std = jnp.asarray(prior_std, jnp.float32)
-        self.drift_std = jnp.asarray(drift_std, jnp.float32)
+        self.keyframe_std = jnp.asarray(keyframe_std, jnp.float32)
         self.evidence_weight = jnp.asarray(evidence_weight, jnp.float32)
         self.grid_size = int(grid_size)
         self.levels = int(levels)
@@ -222,16 +248,30 @@ class ScaleAdaptation(AbstractScaleModel):
     def initial(self):
         return ScaleEstimate(0.0, self.prior_std)
 
-    def handover(self, estimate):
-        return ScaleEstimate(estimate.mean, jnp.sqrt(jnp.square(estimate.std) + jnp.square(self.drift_std)))
+    def keyframe_prior(self, sequence):
+        return ScaleEstimate(
+            sequence.mean, jnp.sqrt(jnp.square(sequence.std) + jnp.square(self.keyframe_std))
+        )
 
-    def estimate(self, probabilities, evidence, prior, likelihood, config):
+    def update_sequence(self, sequence, prior, posterior):
+        # The keyframe's evidence alone, about t = c + u: for c it is N(mean, 1/precision + keyframe_std^2).
+        mean, precision = _evidence_alone(prior, posterior)
+        var = 1.0 / jnp.maximum(precision, 1e-12) + jnp.square(self.keyframe_std)
+        p_c = 1.0 / jnp.square(jnp.maximum(sequence.std, 1e-6))
+        p_e = jnp.where(precision > 0, 1.0 / var, 0.0)
+        return ScaleEstimate((sequence.mean * p_c + mean * p_e) / (p_c + p_e), 1.0 / jnp.sqrt(p_c + p_e))
+
+    def estimate(self, probabilities, evidence, prior, config):
+        # q_t is the network's own distribution at scale e^t, not the tempered prior the volume uses:
+        # a prior flattened to cover scale errors puts mass on near bins that low-parallax evidence
+        # rules out, while it cannot rule out far ones (their parallax vanishes), and that one-sided
+        # penalty pulls the estimate farther the flatter q is (see train/calibrate_scale.py).
         return estimate_prior_scale(
             probabilities,
             evidence,
             prior,
             config,
-            likelihood=likelihood,
+            likelihood=PAPER_LIKELIHOOD,
             evidence_weight=self.evidence_weight,
             grid_size=self.grid_size,
             levels=self.levels,
@@ -241,14 +281,14 @@ class ScaleAdaptation(AbstractScaleModel):
     def to_dict(self) -> dict[str, float]:
         return {
             "prior_std": float(self.prior_std),
-            "drift_std": float(self.drift_std),
+            "keyframe_std": float(self.keyframe_std),
             "evidence_weight": float(self.evidence_weight),
         }
 
     @classmethod
     def from_dict(cls, values: dict) -> ScaleAdaptation:
         """The inverse of ``to_dict`` (a checkpoint's metadata); ValueError on an unknown or bad value."""
-        known = {"prior_std", "drift_std", "evidence_weight"}
+        known = {"prior_std", "keyframe_std", "evidence_weight"}
         unknown = set(values) - known
         if unknown:
             raise ValueError(f"unknown scale-adaptation fields: {', '.join(sorted(unknown))}")

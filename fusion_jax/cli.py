@@ -647,6 +647,9 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from .data._xla_cache import enable_persistent_cache
+
+    enable_persistent_cache()
     out = out_dir(args)
     try:
         return run_reconstruct(args)

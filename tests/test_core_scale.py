@@ -131,7 +131,8 @@ def test_rescaled_state_is_the_volume_built_from_the_rescaled_prior(calibration)
     prior = fj.Prior(net, jnp.zeros((12, 16, 3)), jnp.zeros((12, 16)))
     adapt = fj.ScaleAdaptation(prior_std=0.4, evidence_weight=50.0, ray_stride=1)
     state = fj.init_keyframe(img, np.eye(4), prior, CFG, calibration=calibration, scale=adapt)
-    assert float(state.scale.mean) == 0.0 and float(state.scale.std) == pytest.approx(0.4)
+    assert float(state.scale.mean) == 0.0
+    assert float(state.scale.std) == pytest.approx(float(np.hypot(0.4, adapt.keyframe_std)))
     for pose in (look_pose([0.05, 0, 0]), look_pose([0.1, 0.02, 0])):
         state = fj.add_frame(state, ref, pose, k, CFG)
     assert int(state.frames_fused) == 2
@@ -140,7 +141,7 @@ def test_rescaled_state_is_the_volume_built_from_the_rescaled_prior(calibration)
     want = jax.nn.softmax(log_q + state.evidence, axis=-1)
     np.testing.assert_allclose(np.asarray(state.probabilities), np.asarray(want), rtol=1e-5, atol=1e-8)
     np.testing.assert_allclose(np.asarray(fj.prior_volume(state)), np.asarray(jnp.exp(log_q)), atol=1e-6)
-    # The next keyframe starts from the handed-over belief: the same mean, widened by the drift.
+    # The next keyframe starts from the sequence's belief after this keyframe's evidence.
     nxt = fj.init_keyframe(
         ref,
         look_pose([0.1, 0.02, 0]),
@@ -151,9 +152,14 @@ def test_rescaled_state_is_the_volume_built_from_the_rescaled_prior(calibration)
         calibration=calibration,
         scale=adapt,
     )
-    assert float(nxt.scale_prior.mean) == pytest.approx(float(state.scale.mean))
-    want_std = np.hypot(float(state.scale.std), float(adapt.drift_std))
-    assert float(nxt.scale_prior.std) == pytest.approx(want_std, rel=1e-5)
+    sequence = fj.sequence_scale(state)
+    assert float(nxt.scale_sequence.mean) == pytest.approx(float(sequence.mean))
+    assert float(nxt.scale_prior.std) == pytest.approx(
+        float(np.hypot(sequence.std, adapt.keyframe_std)), rel=1e-5
+    )
+    # The sequence's belief lies between its start (0) and the keyframe's estimate, and is narrower.
+    assert 0 <= float(sequence.mean) / float(state.scale.mean) <= 1.0
+    assert float(sequence.std) < float(adapt.prior_std)
 
 
 def test_fixed_scale_is_the_paper_volume():
@@ -190,14 +196,14 @@ def test_partly_nan_evidence_is_no_information_for_those_bins_only():
 def test_bad_scale_arguments_are_one_clear_error():
     img, _, _ = _keyframe_pair()
     prior = fj.uniform_prior(CFG)
-    with pytest.raises(ValueError, match="scale_prior.std"):
+    with pytest.raises(ValueError, match="scale_sequence.std"):
         fj.init_keyframe(
             img,
             np.eye(4),
             prior,
             CFG,
             scale=fj.ScaleAdaptation(),
-            scale_prior=fj.ScaleEstimate(0.0, float("nan")),
+            scale_sequence=fj.ScaleEstimate(0.0, float("nan")),
         )
     with pytest.raises(ValueError, match="evidence_weight must be > 0"):
         fj.ScaleAdaptation.from_dict({"evidence_weight": 0.0})

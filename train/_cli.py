@@ -145,6 +145,9 @@ def _lineage(meta: dict) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from fusion_jax.data._xla_cache import enable_persistent_cache
+
+    enable_persistent_cache()
     try:
         return _main(argv)
     except KeyboardInterrupt:  # before training started (reading data, compiling): nothing to save

@@ -141,20 +141,34 @@ def _warp(probabilities, world_from_old, world_from_new, intrinsics, config):
     return fj.warp_distribution(probabilities, intrinsics, old_from_new, config)
 
 
-def warp_samples(frames, start, previous, following, network, config, cal, pixels, rng) -> Samples | None:
+def warp_samples(
+    frames, start, previous, following, network, config, cal, pixels, rng, scale=None
+) -> Samples | None:
     """``keyframe_samples`` of the keyframe at ``start`` plus the warped volume of the keyframe at
-    ``previous`` after it fused its ``following`` frames with ``cal`` (as the mapper's keyframe chain)."""
+    ``previous`` after it fused its ``following`` frames with ``cal`` (as the mapper's keyframe chain).
+    With an adaptive ``scale`` model, both keyframes' priors are at their estimated scales."""
+    scale = fj.FixedScale() if scale is None else scale
     old = frames[previous]
     state = fj.init_keyframe(
-        old.image, old.world_from_camera, network.predict(old.image, old.intrinsics), config, calibration=cal
+        old.image,
+        old.world_from_camera,
+        network.predict(old.image, old.intrinsics),
+        config,
+        calibration=cal,
+        scale=scale,
     )
     for f in frames[previous + 1 : previous + 1 + following]:
         state = fj.add_frame(state, f.image, f.world_from_camera, old.intrinsics, config)
     kf = frames[start]
     warped = _warp(state.probabilities, old.world_from_camera, kf.world_from_camera, kf.intrinsics, config)
-    s = keyframe_samples(
-        frames, start, following, network.predict(kf.image, kf.intrinsics).probabilities, config, pixels, rng
-    )
+    prior = network.predict(kf.image, kf.intrinsics)
+    probabilities = prior.probabilities
+    if scale.adapts:
+        estimate, _ = adapted_scale(
+            frames, start, following, prior, config, cal, scale, fj.sequence_scale(state)
+        )
+        probabilities = fj.scale_depth_distribution(probabilities, estimate.factor, config)
+    s = keyframe_samples(frames, start, following, probabilities, config, pixels, rng)
     if s is None:
         return None
     ys, xs = s.pixels
@@ -436,17 +450,39 @@ def regulariser_study(frames, start, following, prior, config, cal) -> dict[str,
     return out
 
 
-def _collect(sources, config, args, log, t0):
+def adapted_scale(frames, start, following, prior, config, likelihood, scale, previous):
+    """The keyframe's scale estimate as the mapper makes it, and the sequence's belief after it: the
+    keyframe fuses its ``following`` frames with ``likelihood`` and the scale model ``scale``, starting
+    from the sequence's belief ``previous`` (None: the model's initial belief)."""
+    kf = frames[start]
+    state = fj.init_keyframe(
+        kf.image, kf.pose, prior, config, calibration=likelihood, scale=scale, scale_sequence=previous
+    )
+    for f in frames[start + 1 : start + 1 + following]:
+        state = fj.add_frame(state, f.image, f.pose, f.intrinsics, config)
+    return state.scale, fj.sequence_scale(state)
+
+
+def _collect(sources, config, args, log, t0, *, likelihood, scale):
     """Sample every keyframe of every source: (fit Samples, held-out Samples, held-out (source, start)),
-    with the source name of each fit part."""
+    with the source name of each fit part. With an adaptive ``scale`` model, each keyframe's prior is
+    the network's at the scale its frames estimate (under ``likelihood``, the current calibration), as
+    the mapper's volumes will have it: the fit then sees the prior the pipeline fuses."""
     rng = np.random.default_rng(0)
     fit_parts, fit_sources, held_parts, held_index = [], [], [], []
     for name, frames, network in sources:
         starts = list(range(0, len(frames) - args.following, args.every))
         n_held = max(1, int(round(args.holdout * len(starts))))
+        sequence = None  # the sequence's belief about its scale, keyframe to keyframe
         for j, start in enumerate(starts):
             prior = network.predict(frames[start].image, frames[start].intrinsics)
-            s = keyframe_samples(frames, start, args.following, prior.probabilities, config, args.pixels, rng)
+            probabilities = prior.probabilities
+            if scale.adapts:
+                estimate, sequence = adapted_scale(
+                    frames, start, args.following, prior, config, likelihood, scale, sequence
+                )
+                probabilities = fj.scale_depth_distribution(probabilities, estimate.factor, config)
+            s = keyframe_samples(frames, start, args.following, probabilities, config, args.pixels, rng)
             if s is None:
                 continue
             s = dataclasses.replace(s, pixels=None)
@@ -527,6 +563,7 @@ def fit_warp(args, network, ckpt, sources, config, log, argv=None) -> int:
                 base,
                 args.pixels,
                 rng,
+                scale=network.scale_model,
             )
             if s is None:
                 continue
@@ -623,7 +660,9 @@ def main(argv=None) -> int:
         fit_parts, fit_sources, held_parts, held_index = _load_cache(cache)
         log(f"samples from {cache}")
     else:
-        fit_parts, fit_sources, held_parts, held_index = _collect(sources, config, args, log, t0)
+        fit_parts, fit_sources, held_parts, held_index = _collect(
+            sources, config, args, log, t0, likelihood=network.likelihood, scale=network.scale_model
+        )
         if cache is not None:
             _save_cache(cache, fit_parts, fit_sources, held_parts, held_index)
     source_of = {name: (frames, net) for name, frames, net in sources}

@@ -1,21 +1,27 @@
 """`python -m train.calibrate_scale CKPT`: fit the scale-adaptive prior (``fj.ScaleAdaptation``) on real
 non-TUM data, and store it in the checkpoint's metadata (``scale_adaptation``).
 
-The estimator (``fusion_jax/_scale.py``) has three values: sigma_0, the width of log s for a sequence's
-first keyframe; sigma_d, how far log s drifts from one keyframe to the next; and eta, the effective number
-of independent rays of a keyframe's evidence. They are fitted where the truth is known and TUM is not:
-the calibration sources of ``train.calibrate_fusion`` (the HoloLens and 7-Scenes frames the network did
-not train on and, with ``--unseen-network``, another checkpoint of the lineage on a whole scene it never
-saw, as a user's scene is).
+The estimator (``fusion_jax/_scale.py``) has three values: sigma_0, the spread of a sequence's scale c
+(log s) before any keyframe; sigma_u, how far a keyframe's own t = c + u strays from the sequence's c
+(the network's error differs from view to view); and eta, the effective number of independent rays of a
+keyframe's evidence. They are fitted where the truth is known and TUM is not: the calibration sources of
+``train.calibrate_fusion`` (the HoloLens and 7-Scenes frames the network did not train on and, with
+``--unseen-network``, another checkpoint of the lineage on a whole scene it never saw, as a user's scene
+is).
 
 1. Each source is mapped as ``make eval`` maps it (the keyframe policy, the checkpoint's likelihood
    calibration, a provisional ``ScaleAdaptation()`` for the volumes' parallax weights). At the end of
-   each keyframe its data term D(t) = mean over rays of log sum_k q_t(k) L(k) is tabulated on a dense
-   grid of t = log s, with the oracle t* = log(median GT depth / median network expected depth) (ground
-   truth is read here, to fit; the method never reads it).
-2. The sequence filter of ``ScaleAdaptation`` is replayed on those tables for every (eta, sigma_d) of a
-   grid: posterior_k(t) proportional to exp(eta D_k(t)) N(t; m_k, s_k^2), then m, s handed over with
-   the drift. The score is the mean log predictive density of t* under each keyframe's posterior
+   each keyframe its network distribution and fused evidence are kept at the rays the estimator samples
+   (every ``--stride``-th in each direction; ``--cache`` stores them for a rerun), with the oracle
+   t* = log(median GT depth / median network expected depth) (ground truth is read here, to fit; the
+   method never reads it).
+2. Each keyframe's data term D(t) = mean over rays of log sum_k q_t(k) L(k) is tabulated on a dense grid
+   of t = log s, with q_t the network's own distribution (what ``ScaleAdaptation`` uses) and, for
+   comparison, the calibration's tempered prior.
+3. The sequence filter of ``ScaleAdaptation`` is replayed on those tables for every (eta, sigma_u) of a
+   grid: posterior_k(t) proportional to exp(eta D_k(t)) N(t; c_k, var_k + sigma_u^2), then the
+   sequence's belief (c, var) updated with the keyframe's evidence alone (``replay``).
+   The score is the mean log predictive density of t* under each keyframe's posterior
    N(mean_k, std_k^2), each source counted once. sigma_0 is the root mean square of the sequences' mean
    t* over the unseen-scene sources (all sources when there are none): a new scene's scale error.
 
@@ -26,6 +32,7 @@ schedule (both computed from the volume), not on the fitted values.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -43,22 +50,29 @@ from .calibrate_fusion import load_sources
 
 GRID = np.linspace(-np.log(4.0), np.log(4.0), 161)
 ETAS = np.geomspace(1.0, 3000.0, 22)
-DRIFTS = np.array([0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3])
+KEYFRAME_STDS = np.array([0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4])
 
 
-def _data_term(probabilities, evidence, config, likelihood, stride: int) -> np.ndarray:
-    """D(t) on GRID (mean over every ``stride``-th ray in each direction), prior term excluded."""
-    p = jnp.asarray(probabilities)[::stride, ::stride]
-    e = jnp.asarray(evidence)[::stride, ::stride]
+@functools.partial(jax.jit, static_argnums=(2,))
+def _data_term(probabilities, evidence, config, likelihood):
     flat = fj.ScaleEstimate(0.0, 1e6)  # a flat prior: J is the data term alone (up to a constant)
-    j = fj.scale_log_posterior(
-        jnp.asarray(GRID), p, e, flat, config, likelihood=likelihood, evidence_weight=1.0
+    return fj.scale_log_posterior(
+        jnp.asarray(GRID), probabilities, evidence, flat, config, likelihood=likelihood, evidence_weight=1.0
     )
-    return np.asarray(j, np.float64)
+
+
+def data_term(probabilities, evidence, config, likelihood) -> np.ndarray:
+    """D(t) on GRID (the mean over the given rays), prior term excluded; q_t is ``likelihood``'s
+    ``prior_log`` of the shifted network distribution (``PaperLikelihood``: the network's own, as
+    ``ScaleAdaptation`` estimates it)."""
+    return np.asarray(
+        _data_term(jnp.asarray(probabilities), jnp.asarray(evidence), config, likelihood), np.float64
+    )
 
 
 def map_source(frames, network: PriorNetwork, likelihood, config, stride: int, log) -> list[dict]:
-    """Map ``frames`` with the eval's keyframe policy; per finished keyframe: its D(t) table and t*."""
+    """Map ``frames`` with the eval's keyframe policy; per finished keyframe: its network distribution
+    and evidence at every ``stride``-th ray in each direction (as the estimator samples them) and t*."""
     provisional = fj.ScaleAdaptation()
     out = []
     state, kf = None, None
@@ -78,7 +92,9 @@ def map_source(frames, network: PriorNetwork, likelihood, config, stride: int, l
                 "name": kf.name,
                 "frames_fused": int(state.frames_fused),
                 "oracle": oracle,
-                "data": _data_term(p, state.evidence, config, likelihood, stride),
+                "p": np.asarray(p[::stride, ::stride]).reshape(-1, config.num_bins),
+                "evidence": np.asarray(state.evidence[::stride, ::stride]).reshape(-1, config.num_bins),
+                "gt": np.asarray(gt[::stride, ::stride], np.float32).reshape(-1),
             }
         )
 
@@ -110,27 +126,37 @@ def map_source(frames, network: PriorNetwork, likelihood, config, stride: int, l
     return out
 
 
-def replay(keyframes: list[dict], eta: float, sigma0: float, drift: float) -> list[tuple[float, float]]:
-    """The ScaleAdaptation filter on the tabulated data terms: each keyframe's posterior (mean, std)."""
-    m, s = 0.0, sigma0
+def replay(data: list[np.ndarray], eta: float, sigma0: float, sigma_u: float) -> list[tuple[float, float]]:
+    """The ScaleAdaptation filter on the tabulated data terms: each keyframe's posterior (mean, std).
+
+    The same arithmetic as ``ScaleAdaptation.keyframe_prior`` / ``update_sequence`` on the grid: the
+    keyframe's prior N(c, var_c + sigma_u^2), its posterior exp(eta D) x prior, the evidence alone by
+    Gaussian division, and the conjugate update of the sequence's belief (c, var_c)."""
+    c, var_c = 0.0, sigma0**2
     out = []
     spacing = GRID[1] - GRID[0]
-    for k in keyframes:
-        j = eta * k["data"] - 0.5 * np.square((GRID - m) / s)
+    for d in data:
+        m, v = c, var_c + sigma_u**2
+        j = eta * d - 0.5 * np.square(GRID - m) / v
         w = np.exp(j - j.max())
         w /= w.sum()
         mean = float(np.sum(w * GRID))
-        std = float(np.sqrt(np.sum(w * np.square(GRID - mean)) + spacing**2 / 12))
-        out.append((mean, std))
-        m, s = mean, float(np.hypot(std, drift))
+        var = float(np.sum(w * np.square(GRID - mean)) + spacing**2 / 12)
+        out.append((mean, float(np.sqrt(var))))
+        precision = max(1.0 / var - 1.0 / v, 0.0)
+        if precision > 0:
+            evidence = (mean / var - m / v) / precision
+            p_e = 1.0 / (1.0 / precision + sigma_u**2)
+            c = (c / var_c + evidence * p_e) / (1.0 / var_c + p_e)
+            var_c = 1.0 / (1.0 / var_c + p_e)
     return out
 
 
-def score(sources: dict[str, list[dict]], eta: float, sigma0: float, drift: float) -> dict:
+def score(sources: dict[str, list[dict]], data: dict, eta: float, sigma0: float, sigma_u: float) -> dict:
     """Mean log predictive density of t* (each source once), and the RMS error of the mean."""
     per = {}
     for name, kfs in sources.items():
-        post = replay(kfs, eta, sigma0, drift)
+        post = replay(data[name], eta, sigma0, sigma_u)
         t = np.array([k["oracle"] for k in kfs])
         mean = np.array([p[0] for p in post])
         std = np.array([p[1] for p in post])
@@ -139,6 +165,8 @@ def score(sources: dict[str, list[dict]], eta: float, sigma0: float, drift: floa
             "log_predictive": float(np.mean(lpd)),
             "rms_log_error": float(np.sqrt(np.mean(np.square(t - mean)))),
             "rms_log_error_unadapted": float(np.sqrt(np.mean(np.square(t)))),
+            "mean_log_error": float(np.mean(mean - t)),
+            "correlation": float(np.corrcoef(mean, t)[0, 1]) if len(t) > 2 and np.std(mean) > 0 else 0.0,
             "z_rms": float(np.sqrt(np.mean(np.square((t - mean) / std)))),
             "keyframes": len(kfs),
         }
@@ -146,6 +174,61 @@ def score(sources: dict[str, list[dict]], eta: float, sigma0: float, drift: floa
         "log_predictive": float(np.mean([v["log_predictive"] for v in per.values()])),
         "per_source": per,
     }
+
+
+def prior_scores(tables, estimates, likelihood, config) -> dict:
+    """Per source: the network prior (the likelihood's calibrated prior of it) at the network's scale
+    and at each keyframe's estimated scale, scored at the sampled rays with GT: L1-rel of its expected
+    depth and the NLL of the GT bin (nats)."""
+    depths = np.asarray(fj.bin_depths(config))
+    out = {}
+    for name, kfs in tables.items():
+        rows = {"unadapted": {"l1_rel": [], "nll": []}, "adapted": {"l1_rel": [], "nll": []}}
+        for k, (t, _) in zip(kfs, estimates[name], strict=True):
+            gt = k["gt"]
+            ok = (gt > config.min_depth) & (gt < config.max_depth)
+            if ok.sum() < 10:
+                continue
+            gt_bin = np.asarray(fj.depth_to_bin(gt[ok], config))
+            for label, factor in (("unadapted", 1.0), ("adapted", float(np.exp(t)))):
+                p = fj.scale_depth_distribution(jnp.asarray(k["p"][ok]), factor, config)
+                log_q = np.asarray(likelihood.prior_log(p, config))
+                q = np.exp(log_q)
+                expected = q @ depths
+                rows[label]["l1_rel"].append(float(np.mean(np.abs(expected - gt[ok]) / gt[ok])))
+                rows[label]["nll"].append(float(-np.mean(log_q[np.arange(len(gt_bin)), gt_bin])))
+        out[name] = {label: {m: float(np.mean(v)) for m, v in r.items()} for label, r in rows.items()}
+    return out
+
+
+def _save_tables(path: Path, tables: dict[str, list[dict]]) -> None:
+    arrays, index = {}, []
+    for i, (name, kfs) in enumerate(tables.items()):
+        for j, k in enumerate(kfs):
+            arrays[f"p_{i}_{j}"], arrays[f"e_{i}_{j}"], arrays[f"g_{i}_{j}"] = k["p"], k["evidence"], k["gt"]
+            index.append([name, k["name"], k["frames_fused"], k["oracle"]])
+    with atomic_file(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, index=json.dumps(index), **arrays)
+
+
+def _load_tables(path: Path) -> dict[str, list[dict]]:
+    z = np.load(path)
+    tables: dict[str, list[dict]] = {}
+    for name, kf, fused, oracle in json.loads(str(z["index"])):
+        i = list(dict.fromkeys([*tables, name])).index(name)
+        j = len(tables.setdefault(name, []))
+        tables[name].append(
+            {
+                "name": kf,
+                "frames_fused": fused,
+                "oracle": oracle,
+                "p": z[f"p_{i}_{j}"],
+                "evidence": z[f"e_{i}_{j}"],
+                **({"gt": z[f"g_{i}_{j}"]} if f"g_{i}_{j}" in z else {}),
+            }
+        )
+    return tables
 
 
 def main(argv=None) -> int:
@@ -156,9 +239,10 @@ def main(argv=None) -> int:
     p.add_argument("--sevenscenes", default="../shared/data/7scenes/redkitchen_even500")
     p.add_argument("--unseen-network", action="append", default=[], metavar="CKPT")
     p.add_argument(
-        "--stride", type=int, default=4, help="ray subsampling of the data term (as the estimator)"
+        "--stride", type=int, default=6, help="ray subsampling of the data term (as the estimator)"
     )
     p.add_argument("--report", default=None, help="also write the JSON report here")
+    p.add_argument("--cache", default=None, help="an .npz for the keyframe tables (reused when present)")
     p.add_argument("--dry-run", action="store_true", help="fit and report, but do not write the checkpoint")
     args = p.parse_args(argv)
 
@@ -181,23 +265,59 @@ def main(argv=None) -> int:
         print(f"python -m train.calibrate_scale: error: {e}", file=sys.stderr)
         return 2
     likelihood = network.likelihood  # the pipeline's calibration, whichever network gives the prior
-    tables = {}
-    for name, frames, net in sources:
-        log(f"{name}: {len(frames)} frames")
-        tables[name] = map_source(frames, net, likelihood, config, args.stride, log)
-        t = [k["oracle"] for k in tables[name]]
-        log(f"  {len(t)} keyframes, oracle scale {np.exp(np.mean(t)):.3f} (log std {np.std(t):.3f})")
+    cache = Path(args.cache) if args.cache else None
+    if cache is not None and cache.is_file():  # resume: mapping the sources is the slow part
+        tables = _load_tables(cache)
+        log(f"keyframe tables from {cache}")
+    else:
+        tables = {}
+        for name, frames, net in sources:
+            log(f"{name}: {len(frames)} frames")
+            tables[name] = map_source(frames, net, likelihood, config, args.stride, log)
+        if cache is not None:
+            _save_tables(cache, tables)
+    for name, kfs in tables.items():
+        t = [k["oracle"] for k in kfs]
+        log(f"{name}: {len(t)} keyframes, oracle scale {np.exp(np.mean(t)):.3f} (log std {np.std(t):.3f})")
     unseen_names = [n for n in tables if "unseen" in n] or list(tables)
     sigma0 = float(np.sqrt(np.mean([np.mean([k["oracle"] for k in tables[n]]) ** 2 for n in unseen_names])))
     sigma0 = max(sigma0, 0.05)
-    grid = {(eta, d): score(tables, eta, sigma0, d) for eta in ETAS for d in DRIFTS}
-    (eta, drift), best = max(grid.items(), key=lambda kv: kv[1]["log_predictive"])
-    fitted = fj.ScaleAdaptation(prior_std=sigma0, drift_std=drift, evidence_weight=eta)
-    fixed = score(tables, 1e-9, 1e-3, 1e-3)  # no adaptation: every posterior at t = 0
-    log(f"fitted {fitted.to_dict()}: log predictive {best['log_predictive']:.3f}")
-    for name, v in best["per_source"].items():
+    # The estimator's q_t: the network's own distribution (what ScaleAdaptation uses), and for
+    # comparison the tempered prior of the likelihood calibration.
+    variants = {"network": fj.PaperLikelihood(), "calibrated prior": likelihood}
+    fits = {}
+    for label, model in variants.items():
+        data = {
+            n: [data_term(k["p"], k["evidence"], config, model) for k in kfs] for n, kfs in tables.items()
+        }
+        grid = {(eta, u): score(tables, data, eta, sigma0, u) for eta in ETAS for u in KEYFRAME_STDS}
+        (eta, sigma_u), best = max(grid.items(), key=lambda kv: kv[1]["log_predictive"])
+        fits[label] = {"eta": eta, "sigma_u": sigma_u, "best": best, "grid": grid, "data": data}
         log(
-            f"  {name}: RMS log error {v['rms_log_error']:.3f} (unadapted {v['rms_log_error_unadapted']:.3f})"
+            f"q = {label}: eta {eta:.3g}, keyframe std {sigma_u:.3g}: "
+            f"log predictive {best['log_predictive']:.3f}"
+        )
+        for name, v in best["per_source"].items():
+            log(
+                f"  {name}: RMS log error {v['rms_log_error']:.3f} (unadapted "
+                f"{v['rms_log_error_unadapted']:.3f}), mean error {v['mean_log_error']:+.3f}, "
+                f"correlation {v['correlation']:.2f}"
+            )
+    chosen = fits["network"]
+    eta, sigma_u, best, data = chosen["eta"], chosen["sigma_u"], chosen["best"], chosen["data"]
+    fitted = fj.ScaleAdaptation(prior_std=sigma0, keyframe_std=sigma_u, evidence_weight=eta)
+    fixed = score(tables, data, 1e-9, 1e-3, 1e-3)  # no adaptation: every posterior at t = 0
+    log(f"stored {fitted.to_dict()}")
+    estimates = {n: replay(data[n], eta, sigma0, sigma_u) for n in tables}
+    priors = (
+        prior_scores(tables, estimates, likelihood, config)
+        if all("gt" in k for v in tables.values() for k in v)
+        else {}
+    )
+    for name, v in priors.items():
+        log(
+            f"  {name}: prior L1-rel {v['unadapted']['l1_rel']:.3f} -> {v['adapted']['l1_rel']:.3f}, "
+            f"NLL {v['unadapted']['nll']:.3f} -> {v['adapted']['nll']:.3f}"
         )
     from eval.provenance import command_line, provenance
 
@@ -207,18 +327,31 @@ def main(argv=None) -> int:
         "fitted": fitted.to_dict(),
         "score": best,
         "unadapted_score": fixed,
+        "prior_scores": priors,
         "sigma0_from": unseen_names,
-        "grid": [
-            {"evidence_weight": float(e), "drift_std": float(d), "log_predictive": v["log_predictive"]}
-            for (e, d), v in grid.items()
-        ],
+        "variants": {
+            label: {
+                "evidence_weight": float(f["eta"]),
+                "keyframe_std": float(f["sigma_u"]),
+                "score": f["best"],
+                "grid": [
+                    {
+                        "evidence_weight": float(e),
+                        "keyframe_std": float(d),
+                        "log_predictive": v["log_predictive"],
+                    }
+                    for (e, d), v in f["grid"].items()
+                ],
+            }
+            for label, f in fits.items()
+        },
         "keyframes": {
             n: [
                 {
                     "name": k["name"],
                     "oracle_log_scale": k["oracle"],
                     "frames_fused": k["frames_fused"],
-                    "estimate": replay(kfs, eta, sigma0, drift)[i],
+                    "estimate": replay(data[n], eta, sigma0, sigma_u)[i],
                 }
                 for i, k in enumerate(kfs)
             ]
