@@ -305,17 +305,20 @@ def preview(image: np.ndarray, kf, config: FusionConfig, max_std: float) -> np.n
     return np.concatenate([np.concatenate([bgr, depth, std], axis=1), bars], axis=0)
 
 
-def write_outputs(tmp: Path, result, posed, xyz, rgb, conf, max_std: float) -> None:
-    """The keyframe maps, previews and cloud into ``tmp`` (the atomic_dir's temporary folder)."""
+def write_outputs(tmp: Path, result, posed, xyz, rgb, conf, max_std: float, unit: float = 1.0) -> None:
+    """The keyframe maps, previews and cloud into ``tmp`` (the atomic_dir's temporary folder). ``unit``:
+    the poses' units per unit of the mapped depths (``pose_unit_scale``); maps are written in the poses'
+    units."""
     for sub in ("depth", "uncertainty", "preview"):
         (tmp / sub).mkdir()
     config = result.config
     for kf in result.keyframes:
         stem = posed.names[kf.index]
-        np.save(tmp / "depth" / f"{stem}.npy", kf.depth)
-        np.save(tmp / "uncertainty" / f"{stem}.npy", kf.std)
-        _imwrite(tmp / "depth" / f"{stem}.png", _png16(kf.depth))
-        _imwrite(tmp / "uncertainty" / f"{stem}.png", _png16(kf.std))
+        depth, std = (kf.depth * unit).astype(np.float32), (kf.std * unit).astype(np.float32)
+        np.save(tmp / "depth" / f"{stem}.npy", depth)
+        np.save(tmp / "uncertainty" / f"{stem}.npy", std)
+        _imwrite(tmp / "depth" / f"{stem}.png", _png16(depth))
+        _imwrite(tmp / "uncertainty" / f"{stem}.png", _png16(std))
         _imwrite(tmp / "preview" / f"{stem}.png", preview(posed.images[kf.index], kf, config, max_std))
     write_ply(tmp / "cloud.ply", xyz, rgb, conf)
 
@@ -447,18 +450,61 @@ def _views(args, fmt: str, posed):
     return mode, plans
 
 
-def _scale_record(result, model: PriorModel) -> dict:
+def pose_unit_scale(posed, prior, frames: int = 10) -> float | None:
+    """Pose units per metre of the network's depth, from a model's sparse 3D points (COLMAP or SfM
+    input): the median over up to ``frames`` frames of (median camera-frame depth of the points the frame
+    observes) / (median expected depth of the network's prior for it). None without points.
+
+    COLMAP's units are arbitrary (a model in units of about 1/11 m put the scene beyond the last depth
+    bin, 12 units): the poses are divided by this factor before mapping, so depths fall inside the bins
+    and the scale-adaptive prior only refines the scale, and the outputs are scaled back."""
+    if posed.point_ids is None or posed.points_xyz is None:
+        return None
+    from ._extraction import expected_depth
+
+    ratios = []
+    for i in np.unique(np.linspace(0, len(posed) - 1, frames).round().astype(int)):
+        ids = [int(j) for j in posed.point_ids[i] if int(j) in posed.points_xyz]
+        if len(ids) < 10:
+            continue
+        world = np.stack([posed.points_xyz[j] for j in ids])
+        pose = np.asarray(posed.poses[i], np.float64)
+        z = ((world - pose[:3, 3]) @ pose[:3, :3])[:, 2]
+        z = z[z > 0]
+        if len(z) < 10:
+            continue
+        k = posed.frame_intrinsics[i]
+        p = prior(np.asarray(posed.images[i], np.float32), k)
+        net = float(
+            np.median(
+                np.asarray(
+                    expected_depth(
+                        p.probabilities,
+                        FusionConfig(width=p.probabilities.shape[1], height=p.probabilities.shape[0]),
+                    )
+                )
+            )
+        )
+        ratios.append(float(np.median(z)) / net)
+    return float(np.median(ratios)) if ratios else None
+
+
+def _scale_record(result, model: PriorModel, unit: float) -> dict:
     """The prior's scale over the sequence: the last keyframe's estimate s (depth = s x the network's
-    metric depth, so the poses' unit is 1 / s metres where they are not metric) and its log std."""
+    metric depth in the mapped units) with its log std, and metres per pose unit = 1 / (unit s), where
+    ``unit`` is the poses' units per mapped unit (``pose_unit_scale``; 1 when the poses were mapped as
+    they are)."""
     if isinstance(model.scale, FixedScale) or not result.keyframes:
-        return {"adaptive": False}
+        return {"adaptive": False, "pose_units_per_mapped_unit": unit}
     last = result.keyframes[-1]
     return {
         "adaptive": True,
         "sequence": last.scale,
         "log_std": last.scale_log_std,
-        "metres_per_pose_unit": 1.0 / last.scale,
-        "note": "depth = scale x the network's metric depth; metres per pose unit = 1 / scale",
+        "pose_units_per_mapped_unit": unit,
+        "metres_per_pose_unit": 1.0 / (unit * last.scale),
+        "note": "depth = scale x the network's metric depth (mapped units); metres per pose unit = "
+        "1 / (pose_units_per_mapped_unit x scale)",
     }
 
 
@@ -493,6 +539,14 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
         make_regulariser = TVRegulariser()
         weight = float(make_regulariser.weight)
     views, plans = _views(args, fmt, posed)
+    # A model with sparse points (COLMAP, SfM) is mapped in the network's units, and written back in its
+    # own: its poses are divided by the pose units per metre its points give (pose_unit_scale).
+    unit = (pose_unit_scale(posed, model.prior) if args.prior == "network" else None) or 1.0
+    original = posed
+    if unit != 1.0:
+        poses = np.array(posed.poses, np.float64)
+        poses[:, :3, 3] /= unit
+        posed = dataclasses.replace(posed, poses=poses)
     result = reconstruct(
         posed.images,
         posed.poses,
@@ -531,14 +585,15 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
                 masks,
                 [posed.poses[kf.index] for kf in result.keyframes],
                 [ks[kf.index] for kf in result.keyframes],
-                voxel_size=args.voxel_size,
+                voxel_size=None if args.voxel_size is None else args.voxel_size / unit,  # mapped units
                 max_depth=result.config.max_depth,
             )
-            mesh = (vertices, triangles, colours) if len(triangles) else None  # no empty mesh.ply
+            # In the poses' own units, as the cloud below.
+            mesh = (vertices * unit, triangles, colours) if len(triangles) else None  # no empty mesh.ply
             mesh_record = {
                 "vertices": len(vertices),
                 "triangles": len(triangles),
-                "voxel_size": voxel,
+                "voxel_size": voxel * unit,
                 "min_confidence": min_conf,
             }
             if not len(triangles):
@@ -562,8 +617,8 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
                 "frames_fused": kf.frames_fused,
                 "references": [names[r] for r in kf.references],
                 "converged": kf.converged,
-                "median_depth": float(np.median(kf.depth)),
-                "median_std": float(np.median(kf.std)),
+                "median_depth": float(np.median(kf.depth)) * unit,
+                "median_std": float(np.median(kf.std)) * unit,
                 "scale": kf.scale,
                 "scale_log_std": kf.scale_log_std,
                 "points": int(keep_mask(kf, result.config, args.max_std).sum()),
@@ -572,7 +627,7 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
             for kf in result.keyframes
         ],
         "points": len(xyz),
-        "scale": _scale_record(result, model),
+        "scale": _scale_record(result, model, unit),
         "mesh": mesh_record,
         "warning": warning,
         "timings_s": {},
@@ -603,7 +658,7 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
         },
     }
     with atomic_dir(out) as tmp:
-        write_outputs(tmp, result, posed, xyz, rgb, conf, args.max_std)
+        write_outputs(tmp, result, original, xyz * unit, rgb, conf, args.max_std, unit)
         if mesh is not None:
             from .data._mesh import write_mesh_ply
 
@@ -614,15 +669,15 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
             keyframes = [
                 {
                     "stem": names[kf.index],
-                    "pose": posed.poses[kf.index],
+                    "pose": original.poses[kf.index],
                     "intrinsics": ks[kf.index],
                     "image": posed.images[kf.index],
-                    "depth": kf.depth,
-                    "std": kf.std,
+                    "depth": kf.depth * unit,
+                    "std": kf.std * unit,
                 }
                 for kf in result.keyframes
             ]
-            write_recording(tmp / "recording.rrd", keyframes, (xyz, rgb), mesh)
+            write_recording(tmp / "recording.rrd", keyframes, (xyz * unit, rgb), mesh)
         if sfm is not None:
             shutil.copytree(sfm["model"], tmp / "sparse")
             if sfm["video"]:

@@ -184,19 +184,32 @@ def test_extraction_cost_gradient_matches_finite_differences():
     logits = jnp.asarray(np.random.default_rng(11).normal(size=(9, 12, 32)), jnp.float32)
     normals = jnp.tile(jnp.array([0.0, 0.0, -1.0]), (9, 12, 1))
 
-    def cost(x):
+    def solve(x):
         regulariser = fj.NormalRegulariser(normals, jnp.zeros((9, 12)))
-        return fj.extract_depth(jax.nn.softmax(x, -1), k, cfg, regulariser=regulariser).cost
+        return fj.extract_depth(jax.nn.softmax(x, -1), k, cfg, regulariser=regulariser)
 
     # One compiled value_and_grad for the gradient and every difference quotient.
-    value_and_grad = jax.jit(jax.value_and_grad(cost))
+    value_and_grad = jax.jit(jax.value_and_grad(lambda x: solve(x).cost))
+    solved = jax.jit(solve)
     grad = value_and_grad(logits)[1]
-    for i in [(4, 6, 3), (2, 9, 17), (7, 1, 30)]:
+    base = solved(logits)
+    compared = 0
+    for i in [(4, 6, 3), (2, 9, 17), (7, 1, 30), (1, 2, 5), (6, 10, 12), (3, 3, 25)]:
         # float32 costs near 270 resolve differences of ~3e-5: the difference quotient is good to ~1e-3.
-        plus, minus = (float(value_and_grad(logits.at[i].add(h))[0]) for h in (3e-2, -3e-2))
-        fd = (plus - minus) / 6e-2
+        ends = [solved(logits.at[i].add(h)) for h in (3e-2, -3e-2)]
+        # The envelope theorem holds where the minimiser moves continuously: a perturbed solve that lands
+        # in another basin (a jump of the depth map; it happens at some pixels on some CPUs, whose XLA
+        # code rounds differently along the solver's path) has no derivative to compare with.
+        if (
+            not all(bool(e.converged) for e in ends)
+            or max(float(jnp.max(jnp.abs(e.depth - base.depth))) for e in ends) > 0.05
+        ):
+            continue
+        fd = (float(ends[0].cost) - float(ends[1].cost)) / 6e-2
         assert abs(fd) > 5e-3
         np.testing.assert_allclose(float(grad[i]), fd, rtol=0.05, atol=1.5e-3)
+        compared += 1
+    assert compared >= 3, compared
 
 
 def _multimodal_volume(shape, num_bins, seed):

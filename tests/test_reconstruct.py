@@ -410,3 +410,39 @@ def test_readme_usage_block_lists_every_option():
     text = (ROOT / "README.md").read_text()
     block = text.split(".venv/bin/fusion-jax reconstruct IMAGES", 1)[1].split("```", 1)[0]
     assert [o for o in options if o not in block] == []
+
+
+def test_pose_unit_scale_from_sparse_points():
+    """A model in units of 1/10 m (points 20 units in front of the camera where the network sees 2 m)
+    gives 10 pose units per metre, so the poses are mapped in metres; no points: no factor."""
+    import dataclasses as dc
+
+    from fusion_jax.cli import pose_unit_scale
+
+    config = fj.FusionConfig(width=16, height=12)
+    k = fj.Intrinsics(14.0, 14.0, 7.5, 5.5)
+    depths = np.asarray(fj.bin_depths(config))
+    p = np.zeros((12, 16, config.num_bins), np.float32)
+    p[..., int(np.argmin(np.abs(depths - 2.0)))] = 1.0
+    base = fj.uniform_prior(config)
+    prior = fj.Prior(p, base.normals, base.boundaries)
+    seen = depths[int(np.argmin(np.abs(depths - 2.0)))]
+    rng = np.random.default_rng(0)
+    poses = np.stack([np.eye(4)] * 3)
+    poses[:, 0, 3] = [0.0, 1.0, 2.0]
+    points = {i: np.array([rng.uniform(-3, 3), rng.uniform(-3, 3), 20.0]) for i in range(50)}
+
+    @dc.dataclass
+    class Posed:
+        poses: np.ndarray
+        images: np.ndarray
+        frame_intrinsics: list
+        point_ids: list | None
+        points_xyz: dict | None
+
+        def __len__(self):
+            return len(self.poses)
+
+    posed = Posed(poses, np.zeros((3, 12, 16, 3), np.float32), [k] * 3, [np.arange(50)] * 3, points)
+    assert pose_unit_scale(posed, lambda image, intrinsics: prior) == pytest.approx(20.0 / seen, rel=1e-3)
+    assert pose_unit_scale(dc.replace(posed, point_ids=None), lambda image, intrinsics: prior) is None

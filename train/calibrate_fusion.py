@@ -709,7 +709,9 @@ def main(argv=None) -> int:
         rows = {"paper": [], best: []}
         for _name, frames, net, start in held_keyframes:
             prior = net.predict(frames[start].image, frames[start].intrinsics)
-            rows["paper"].append(mapper_l1(frames, start, args.following, prior, config, None, lambda_normal))
+            rows["paper"].append(
+                mapper_l1(frames, start, args.following, prior, config, fj.PaperLikelihood(), lambda_normal)
+            )
             rows[best].append(mapper_l1(frames, start, args.following, prior, config, chosen, lambda_normal))
         for m, r in rows.items():
             report[m]["heldout_l1_rel"] = {k: float(np.mean([x[k] for x in r])) for k in r[0]}
