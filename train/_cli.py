@@ -9,6 +9,12 @@ Example (the shipped checkpoint):
 Misuse and unusable data exit 2 with one line. ``--resume`` continues from the latest orbax checkpoint in
 ``--workdir`` at the same step with the same batches (they depend only on --seed and the step).
 TUM sequences are evaluation data and are refused.
+
+Across processes and hosts (``jax.distributed``, train/_distributed.py): the same command on every
+process, with ``--coordinator-address HOST:PORT --num-processes N --process-id I`` (or the variables
+JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID); ``--batch-size`` is the global batch,
+divisible by the number of devices of all processes together, and ``--workdir`` a folder every process
+sees (orbax's checkpoints are written into it collectively).
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ from fusion_jax import FusionConfig
 from fusion_jax.data import DataError
 from fusion_jax.network import BACKBONES, CheckpointError, PretrainedError, load_checkpoint
 
+from . import _distributed
 from ._data import DEFAULT_SYNTHETIC_DIR, SourceSpec, load_source, mean_bin_histogram, write_photos
 
 
@@ -116,6 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--synthetic-dir", type=Path, default=DEFAULT_SYNTHETIC_DIR)
     ap.add_argument("--synthetic-frames", type=int, default=30)
     ap.add_argument("--no-progress", action="store_true", help="plain JSON log lines instead of a tqdm bar")
+    _distributed.add_arguments(ap)
     return ap
 
 
@@ -172,6 +180,20 @@ def _main(argv: list[str] | None) -> int:
         )
     except ValueError as e:
         ap.error(str(e))
+    try:
+        cluster = _distributed.resolve(args)
+    except ValueError as e:
+        ap.error(str(e))
+    if cluster is not None:  # before anything touches a JAX device
+        try:
+            _distributed.initialize(cluster)
+        except (RuntimeError, ValueError) as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            ap.error(
+                f"jax.distributed (process {cluster.process_id} of {cluster.num_processes}, coordinator "
+                f"{cluster.coordinator_address}): {first}"
+            )
+    lead = cluster is None or cluster.process_id == 0
 
     # Heavy imports after argument checks so misuse fails fast.
     from ._loop import (
@@ -211,22 +233,29 @@ def _main(argv: list[str] | None) -> int:
                 photos=photos,
             )
 
+        # Every process reads all sources (each then builds only its rows of each batch). Process 0 first:
+        # it writes the synthetic scenes and photos that the others then find in place, not half-written.
+        if not lead:
+            _distributed.sync("python -m train: data written")
         # Real sources first: their training frames texture the realistic rooms.
         loaded = {i: load(s) for i, s in enumerate(args.data) if s.kind != "realistic"}
         if any(s.kind == "realistic" for s in args.data):
             photos = write_photos(list(loaded.values()), args.synthetic_dir / "photos")
             loaded |= {i: load(s, photos) for i, s in enumerate(args.data) if s.kind == "realistic"}
         sources = [loaded[i] for i in range(len(args.data))]
+        if lead:
+            _distributed.sync("python -m train: data written")
         print(
             "data: "
             + ", ".join(
                 f"{s.spec.kind}:{s.spec.arg} {len(s.train)} train / {len(s.val)} val (weight {s.spec.weight})"
                 for s in sources
             )
-            + f" [{time.time() - t:.0f} s]",
+            + f" [{time.time() - t:.0f} s]"
+            + (f" (process {cluster.process_id} of {cluster.num_processes})" if cluster else ""),
             file=sys.stderr,
         )
-        if note:
+        if note and lead:
             print(note, file=sys.stderr)
         hist = mean_bin_histogram(sources, config)
         tc = TrainConfig(
@@ -261,6 +290,7 @@ def _main(argv: list[str] | None) -> int:
             "canonical_focal": canonical_focal,
             "pretrained": Path(pretrained).name if pretrained else None,
             "init_from": str(args.init_from) if args.init_from else None,
+            "processes": 1 if cluster is None else cluster.num_processes,
             # The run's own record (the model card is generated from it, never edited by hand).
             "command": shlex.join(["python", "-m", "train", *(sys.argv[1:] if argv is None else argv)]),
             "parent": _lineage(parent.metadata) if parent is not None else None,

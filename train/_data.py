@@ -1,9 +1,11 @@
 """Training data: sources (7-Scenes, DeepVideoMVS folders such as the HoloLens one, ScanNet, synthetic),
 targets, augmentation and a prefetching loader.
 
-Every batch is a pure function of (seed, step): the step's RNG picks the source of each example by its
-weight, a frame uniformly within it, and its augmentation (zoom crop, flip, colour jitter, blur). So
-``--resume`` continues with exactly the batches an uninterrupted run would have seen.
+Every batch is a pure function of (seed, step), and each of its examples of (seed, step, row): the
+example's own RNG picks its source by weight, a frame uniformly within it, and its augmentation (zoom
+crop, flip, colour jitter, blur). So ``--resume`` continues with exactly the batches an uninterrupted
+run would have seen, and under ``jax.distributed`` each process builds only its own rows of the global
+batch (``BatchSampler(rows=...)``), the same rows a single process would build.
 
 **Canonical focal length.** The sources come from cameras of different focal lengths (at 256 px width:
 TUM 207 px, 7-Scenes 234, HoloLens 264), and a single image only fixes depth up to that focal length:
@@ -321,7 +323,11 @@ def _stack(examples) -> dict[str, np.ndarray]:
 
 
 class BatchSampler:
-    """Deterministic training batches: ``batch(step)`` depends only on (seed, step)."""
+    """Deterministic training batches: ``batch(step)`` depends only on (seed, step).
+
+    ``rows``: the rows of each global batch of ``batch_size`` that this process builds (a process's
+    share under ``jax.distributed``, ``Trainer.local_rows``); default all of them.
+    """
 
     def __init__(
         self,
@@ -331,12 +337,14 @@ class BatchSampler:
         *,
         augment: bool = True,
         canonical_focal: float | None = None,
+        rows: slice = slice(None),
     ):
         self.sources = sources
         self.batch_size = batch_size
         self.seed = seed
         self.augment = augment
         self.canonical_focal = canonical_focal
+        self.rows = range(batch_size)[rows]
         w = np.array([s.spec.weight for s in sources], np.float64)
         self.p = w / w.sum()
 
@@ -345,9 +353,10 @@ class BatchSampler:
         return sum(len(s.train) for s in self.sources)
 
     def batch(self, step: int) -> dict[str, np.ndarray]:
-        rng = np.random.default_rng([self.seed, step])
         examples = []
-        for _ in range(self.batch_size):
+        for row in self.rows:
+            # One stream per example: a row is the same whichever process builds it.
+            rng = np.random.default_rng([self.seed, step, row])
             src = self.sources[int(rng.choice(len(self.sources), p=self.p))]
             i = int(rng.integers(len(src.train)))
             aug = Augmentation.draw(rng) if self.augment else Augmentation()
@@ -357,9 +366,12 @@ class BatchSampler:
         return _stack(examples)
 
 
-def validation_batches(sources: list[Source], batch_size: int, canonical_focal: float | None = None):
-    """Held-out frames in fixed order, in batches padded to batch_size; yields (batch, n_real). Depth is
-    canonical (see the module docstring) when ``canonical_focal`` is set, as in training."""
+def validation_batches(
+    sources: list[Source], batch_size: int, canonical_focal: float | None = None, rows: slice = slice(None)
+):
+    """Held-out frames in fixed order, in batches padded to batch_size; yields (batch, n_real), the batch
+    holding only ``rows`` of the padded global batch (see ``BatchSampler``). Depth is canonical (see the
+    module docstring) when ``canonical_focal`` is set, as in training."""
 
     def example(s, i):
         image, depth, normals, boundaries = _example(s.val, i)
@@ -370,7 +382,7 @@ def validation_batches(sources: list[Source], batch_size: int, canonical_focal: 
         chunk = items[k : k + batch_size]
         n = len(chunk)
         chunk = chunk + [chunk[-1]] * (batch_size - n)
-        yield _stack([example(s, i) for s, i in chunk]), n
+        yield _stack([example(s, i) for s, i in chunk[rows]]), n
 
 
 class Prefetcher:

@@ -1,4 +1,12 @@
-"""The training loop: model/optimiser state, a data-parallel jitted step, orbax checkpoints, validation."""
+"""The training loop: model/optimiser state, a data-parallel jitted step, orbax checkpoints, validation.
+
+Data parallel over every device of the run: one host's, or under ``jax.distributed`` (train/_distributed.py)
+all processes' together. Each process builds only its rows of every global batch (``Trainer.local_rows``)
+and the global array is assembled from them (``jax.make_array_from_process_local_data``); the state is
+replicated, so every process steps the same parameters. Orbax writes each checkpoint once (the
+replicated arrays from one process, behind its own barriers); the log, ``latest.msgpack`` and the export
+are written by process 0 alone.
+"""
 
 from __future__ import annotations
 
@@ -144,6 +152,13 @@ class Trainer:
         n = len(devices)
         if tc.batch_size % n:
             raise TrainError(f"batch size {tc.batch_size} is not divisible by the {n} devices")
+        # This process's rows of a global batch: those its devices hold (contiguous, as make_array_from_
+        # process_local_data wants them). One process: all rows.
+        starts = sorted(
+            (i.start or 0, i.stop or tc.batch_size)
+            for (i,) in self.batch_sharding.addressable_devices_indices_map((tc.batch_size,)).values()
+        )
+        self.local_rows = slice(starts[0][0], starts[-1][1])
         # Host copies: the step donates its input buffers, so never alias the caller's arrays.
         variables = jax.tree.map(lambda a: np.array(a, copy=True), variables)
         self.tx = make_optimizer(tc, variables["params"])
@@ -213,13 +228,20 @@ class Trainer:
         self.state = jax.device_put(self.initial_state, self.replicated)
 
     def put_batch(self, batch: dict[str, np.ndarray]):
-        return jax.device_put(batch, self.batch_sharding)
+        """The global batch from this process's rows of it (``local_rows``; all rows on one process)."""
+        return {
+            k: jax.make_array_from_process_local_data(
+                self.batch_sharding, v, (self.tc.batch_size, *v.shape[1:])
+            )
+            for k, v in batch.items()
+        }
 
     def validate(self, sources: list[Source]) -> dict[str, float]:
         """Mean over held-out frames of per-image ordinal loss, L1-rel (expected/argmax), normal angle."""
         sums: dict[str, float] = {}
         n_total = 0
-        for batch, n in validation_batches(sources, self.tc.batch_size, self.tc.canonical_focal):
+        batches = validation_batches(sources, self.tc.batch_size, self.tc.canonical_focal, self.local_rows)
+        for batch, n in batches:
             m = self.eval_step(self.state["params"], self.state["batch_stats"], self.put_batch(batch))
             for k, v in m.items():
                 sums[k] = sums.get(k, 0.0) + float(np.asarray(v)[:n].sum())
@@ -284,7 +306,12 @@ def run(
     if mngr.latest_step() is not None and not resume:
         raise TrainError(f"{workdir} already holds checkpoints; pass --resume or use another --workdir")
     start = (restore_latest(trainer, mngr) or 0) if resume else 0
-    sampler = BatchSampler(sources, tc.batch_size, tc.seed, canonical_focal=tc.canonical_focal)
+    sampler = BatchSampler(
+        sources, tc.batch_size, tc.seed, canonical_focal=tc.canonical_focal, rows=trainer.local_rows
+    )
+    # Under jax.distributed every process runs this loop (the steps and orbax's saves are collective);
+    # the files beside the checkpoints are process 0's.
+    lead = jax.process_index() == 0
     steps_per_epoch = max(1, -(-sampler.num_train_frames // tc.batch_size))
     val_every = tc.val_every or steps_per_epoch
     stop_at = tc.stop_at if stop_at is None else stop_at
@@ -293,7 +320,12 @@ def run(
     history: list[dict] = []
     last_val: dict = metadata.get("validation", {})
     bar = tqdm(
-        total=stop, initial=start, disable=not progress, file=sys.stderr, mininterval=5.0, dynamic_ncols=True
+        total=stop,
+        initial=start,
+        disable=not (progress and lead),
+        file=sys.stderr,
+        mininterval=5.0,
+        dynamic_ncols=True,
     )
     t0, imgs, last = time.time(), 0, None
     t_start = time.time()
@@ -301,11 +333,12 @@ def run(
     def save(step):
         mngr.save(step, args=ocp.args.StandardSave(trainer.state), force=True)
         mngr.wait_until_finished()
-        export(
-            trainer,
-            workdir / "latest.msgpack",
-            metadata | {"validation": last_val, "wall_time_s": time.time() - t_start},
-        )
+        if lead:
+            export(
+                trainer,
+                workdir / "latest.msgpack",
+                metadata | {"validation": last_val, "wall_time_s": time.time() - t_start},
+            )
 
     loader = Prefetcher(sampler, start, stop)
     # Ctrl-C is deferred to the end of the step: the step donates the state's buffers, so an interrupt
@@ -330,16 +363,18 @@ def run(
                 bar.set_postfix(loss=f"{last['loss']:.3f}", img_s=f"{rate:.2f}")
                 rec = {"step": done, **last, "images_per_s": rate, "time": time.time()}
                 history.append(rec)
-                with open(log_path, "a") as f:
-                    f.write(json.dumps(rec) + "\n")
-                if not progress:
+                if lead:
+                    with open(log_path, "a") as f:
+                        f.write(json.dumps(rec) + "\n")
+                if not progress and lead:
                     print(json.dumps(rec), flush=True)
             bar.update(1)
             if done % val_every == 0 or done == stop:
                 last_val = trainer.validate(sources) | {"step": done}
-                with open(log_path, "a") as f:
-                    f.write(json.dumps({"validation": last_val}) + "\n")
-                tqdm.write(f"step {done} validation {json.dumps(last_val)}", file=sys.stderr)
+                if lead:
+                    with open(log_path, "a") as f:
+                        f.write(json.dumps({"validation": last_val}) + "\n")
+                    tqdm.write(f"step {done} validation {json.dumps(last_val)}", file=sys.stderr)
             if done % tc.ckpt_every == 0 or done == stop:
                 save(done)
     except KeyboardInterrupt:
@@ -359,7 +394,7 @@ def run(
     if mngr.latest_step() != trainer.step:
         save(trainer.step)
     summary = {"step": trainer.step, "last_metrics": last, "validation": last_val}
-    if export_path is not None and trainer.step >= tc.steps:
+    if export_path is not None and trainer.step >= tc.steps and lead:
         export(
             trainer,
             Path(export_path),
