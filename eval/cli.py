@@ -1,4 +1,7 @@
-"""`python -m eval`: the paper's three ablation tables for a TUM sequence, or for the embedded default."""
+"""`python -m eval`: the paper's three ablation tables for a TUM sequence, or for the embedded default.
+
+Several sequences (``--seq fr1/xyz,fr1/desk`` or ``--path A,B``): each evaluated as on its own, one after
+another or as Ray tasks (``--ray``), then one combined table (eval/cluster.py)."""
 
 from __future__ import annotations
 
@@ -53,9 +56,13 @@ def build_parser() -> argparse.ArgumentParser:
         "and warping tables. With no --seq: the embedded synthetic default scene.",
     )
     p.add_argument(
-        "--seq", default=None, help=f"TUM sequence, e.g. fr1/xyz (known: {', '.join(TUM_SEQUENCES)})"
+        "--seq",
+        default=None,
+        help=f"TUM sequence, e.g. fr1/xyz, or several, comma-separated (known: {', '.join(TUM_SEQUENCES)})",
     )
-    p.add_argument("--path", default=None, help="a sequence folder in TUM layout (instead of --seq)")
+    p.add_argument(
+        "--path", default=None, help="a sequence folder in TUM layout, or several, comma-separated"
+    )
     p.add_argument(
         "--tum-root", default=os.environ.get("TUM_ROOT", "data/tum"), help="folder holding TUM sequences"
     )
@@ -96,6 +103,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--record",
         action="store_true",
         help="also write the summary OUT/<sequence>.json that `make readme` renders (the committed results)",
+    )
+    p.add_argument(
+        "--ray",
+        default=None,
+        metavar="auto|ADDRESS",
+        help="each sequence a Ray task: 'auto' (this machine's cluster, else a new local one) or a cluster "
+        "address (HOST:6379, ray://HOST:10001); default: one after another in this process",
     )
     return p
 
@@ -151,6 +165,15 @@ def main(argv=None) -> int:
     if args.path is not None and args.seq is not None:
         print("error: give --seq or --path, not both", file=sys.stderr)
         return 2
+    if "," in (args.seq or args.path or "") or args.ray is not None:
+        from .cluster import evaluate_many
+
+        return evaluate_many(args, argv)
+    return run_one(args, argv)
+
+
+def run_one(args, argv=None) -> int:
+    """One sequence (``args.seq`` or ``args.path``, or the default): the exit code, errors on stderr."""
     out = Path(args.out)
     try:
         return _run(args, out, argv)

@@ -339,3 +339,24 @@ def write_report(result: EvaluationResult, sequence: str, config: fj.FusionConfi
             _reliability_figure(result, tmp / "reliability.png")
             _sparsification_figure(result, tmp / "sparsification.png")
     return out_dir
+
+
+def combined_table(metrics: list[dict]) -> str:
+    """One row per sequence (metrics.json dicts, ``metrics_json``): Table 1's L1-rel of each input and the
+    fused system's L1-rel, L2-rel and RMSE, with the paper's Fused row beside where it has the sequence."""
+    head = (
+        "| Sequence | Frames | Keyframes | Network L1-rel | Photometric L1-rel | Fused L1-rel | Fused L2-rel "
+        "| Fused RMSE | paper Fused L1-rel | paper L2-rel | paper RMSE | wall time (s) |"
+    )
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for m in metrics:
+        fusion = m["fusion"]
+        ref = PAPER.get(m["sequence"], {}).get(("fusion", "fused"))
+        paper = " | ".join(f"{x:.3f}" for x in ref) if ref else "- | - | -"
+        lines.append(
+            f"| {m['sequence']} | {m['frames']} | {m['keyframes']} | {_f(fusion['network']['l1_rel'])} "
+            f"| {_f(fusion['photometric']['l1_rel'])} | {_f(fusion['fused']['l1_rel'])} "
+            f"| {_f(fusion['fused']['l2_rel'])} | {_f(fusion['fused']['rmse'])} | {paper} "
+            f"| {m['wall_time_s']:.1f} |"
+        )
+    return "\n".join(lines)

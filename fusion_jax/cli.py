@@ -73,7 +73,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Keyframe depth and uncertainty maps and a fused point cloud of posed PNG or JPG "
         "images (centre-cropped to 4:3, resized to 256x192). No ground truth is used.",
     )
-    r.add_argument("images", help="image folder (for --format dvmvs: the DeepVideoMVS folder)")
+    r.add_argument(
+        "images",
+        nargs="+",
+        help="image folder (for --format dvmvs: the DeepVideoMVS folder); several: one scene each, "
+        "into OUT/<folder name>, a relative --poses / --intrinsics inside each (fusion_jax/cluster.py)",
+    )
     r.add_argument("--poses", default=None, help="trajectory / matrices file or COLMAP text model folder")
     r.add_argument(
         "--format",
@@ -115,6 +120,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-frames", type=_positive(int), default=None, help="use only the first N posed images"
     )
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.add_argument(
+        "--ray",
+        default=None,
+        metavar="auto|ADDRESS",
+        help="each scene a Ray task: 'auto' (this machine's cluster, else a new local one) or a cluster "
+        "address (HOST:6379, ray://HOST:10001); default: one after another in this process",
+    )
     return p
 
 
@@ -315,6 +327,16 @@ def run_reconstruct(args) -> int:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if len(args.images) > 1 or args.ray is not None:
+        from .cluster import reconstruct_folders
+
+        return reconstruct_folders(args)
+    args.images = args.images[0]
+    return reconstruct_one(args)
+
+
+def reconstruct_one(args) -> int:
+    """One scene folder (``args.images``): the exit code, its errors on stderr."""
     out = out_dir(args)
     try:
         return run_reconstruct(args)
