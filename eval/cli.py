@@ -6,6 +6,7 @@ another or as Ray tasks (``--ray``), then one combined table (eval/cluster.py)."
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import platform
@@ -47,6 +48,11 @@ def _argument(parse, ok, message: str):
 positive_int = _argument(int, lambda v: v > 0, "FRAMES must be a positive integer, got {}")
 weight = _argument(float, lambda v: math.isfinite(v) and v >= 0, "a weight must be finite and >= 0, got {}")
 seconds = _argument(float, math.isfinite, "--time-offset must be a finite number of seconds, got {}")
+resolution = _argument(
+    lambda t: tuple(int(x) for x in t.split("x")),
+    lambda wh: len(wh) == 2 and min(wh) >= 8,
+    "--resolution must be WIDTHxHEIGHT (at least 8x8), got {}",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,6 +73,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--tum-root", default=os.environ.get("TUM_ROOT", "data/tum"), help="folder holding TUM sequences"
     )
     p.add_argument("--frames", type=positive_int, default=None, help="use only the first N frames")
+    p.add_argument(
+        "--resolution",
+        type=resolution,
+        default=None,
+        metavar="WIDTHxHEIGHT",
+        help="keyframe resolution (default: the paper's 256x192, what the committed results use)",
+    )
     p.add_argument("--out", default="results", help="results folder (default: results)")
     p.add_argument("--prior", default="network", choices=("network", "uniform"), help="keyframe prior source")
     p.add_argument("--checkpoint", default=None, help="network checkpoint file (default: the shipped one)")
@@ -224,6 +237,8 @@ def _run(args, out_root: Path, argv=None) -> int:
     from .run import evaluate_sequence
 
     config = fj.FusionConfig()
+    if args.resolution is not None:
+        config = dataclasses.replace(config, width=args.resolution[0], height=args.resolution[1])
     try:
         name, sequence = load_sequence(args, config)
         prior_source = make_prior_source(args.prior, config, args.checkpoint)

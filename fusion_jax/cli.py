@@ -77,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
         "images",
         nargs="+",
         help="image folder (for --format dvmvs: the DeepVideoMVS folder); several: one scene each, "
-        "into OUT/<folder name>, a relative --poses / --intrinsics inside each (fusion_jax/cluster.py)",
+        "into OUT/<folder name>, a relative --poses / --intrinsics taken from each (e.g. ../traj.txt)",
     )
     r.add_argument("--poses", default=None, help="trajectory / matrices file or COLMAP text model folder")
     r.add_argument(

@@ -229,7 +229,8 @@ def _reconstruct_task(namespace: dict) -> tuple[int, Any]:
 def reconstruct_folders(args) -> int:
     """``fusion-jax reconstruct`` over ``args.images`` (a list of folders): OUT/<folder name> each (the
     default OUT: results/reconstruction), sequentially or as Ray tasks (``args.ray``). The options are
-    every scene's; a relative ``--poses`` / ``--intrinsics`` names a file inside each IMAGES folder."""
+    every scene's; a relative ``--poses`` / ``--intrinsics`` is taken from each IMAGES folder (a file in it,
+    or beside it as ``../traj.txt``)."""
     folders = [Path(f) for f in args.images]
     names = [f.resolve().name for f in folders]
     clash = sorted({n for n in names if names.count(n) > 1})
