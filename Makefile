@@ -6,6 +6,8 @@ STAMP := $(VENV)/.installed
 SEQ ?=
 TUM_ROOT ?= data/tum
 FRAMES ?=
+# RAY=auto (this machine's Ray cluster, else a new local one) or a cluster's address: each SEQ a Ray task.
+RAY ?=
 ARGS ?=
 
 .PHONY: install test bench eval train reconstruct readme lint clean
@@ -25,7 +27,7 @@ bench: $(STAMP)
 	$(BIN)/python -m eval.bench $(ARGS)
 
 eval: $(STAMP)
-	$(BIN)/python -m eval $(if $(SEQ),--seq $(SEQ)) --tum-root '$(TUM_ROOT)' $(if $(FRAMES),--frames $(FRAMES)) $(ARGS)
+	$(BIN)/python -m eval $(if $(SEQ),--seq $(SEQ)) --tum-root '$(TUM_ROOT)' $(if $(FRAMES),--frames $(FRAMES)) $(if $(RAY),--ray $(RAY)) $(ARGS)
 
 train: $(STAMP)
 	$(BIN)/python -m train $(ARGS)

@@ -1,0 +1,108 @@
+"""`python -m eval.ray_scaling`: wall time of one multi-sequence `python -m eval` run one after another
+against the same run as tasks on a local Ray cluster of ``--workers`` CPUs, on this machine.
+
+The sequences are synthetic scenes of different seeds (written under data/, as the default scene is).
+Each run is a fresh process, its start, imports and compilations included (every Ray worker compiles its
+own programs; the sequential run compiles once). Both runs' metrics are checked to be equal. Writes
+``--out`` (results/ray_scaling.json) with the command, machine, commit and the load average (the
+machine may be shared: a busy one slows both runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from fusion_jax.data import atomic_file, write_synthetic_sequence
+
+from .cli import machine_record
+
+ROOT = Path(__file__).resolve().parents[1]
+RUN_RECORD = ("wall_time_s", "stage_times_s", "command", "machine")
+RAY_DRIVER = (
+    "import sys, ray; ray.init(num_cpus=int(sys.argv[1]), include_dashboard=False); "
+    "from eval.cli import main; sys.exit(main(sys.argv[2:]))"
+)
+
+
+def _timed(cmd: list[str]) -> float:
+    start = time.perf_counter()
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    took = time.perf_counter() - start
+    if r.returncode != 0:
+        raise SystemExit(f"error: {shlex.join(cmd)} exited {r.returncode}: {r.stderr.strip()[-2000:]}")
+    return took
+
+
+def _commit() -> str:
+    def git(*a):
+        return subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True)
+
+    head, dirty = git("rev-parse", "HEAD"), git("status", "--porcelain", "--untracked-files=no")
+    if head.returncode != 0:
+        return "unknown"
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m eval.ray_scaling", description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", default="21,22,23", help="synthetic scene seeds, one sequence each")
+    p.add_argument("--frames", type=int, default=24, help="frames per sequence")
+    p.add_argument("--workers", type=int, default=2, help="CPUs of the local Ray cluster")
+    p.add_argument("--prior", default="network", choices=("network", "uniform"))
+    p.add_argument("--out", type=Path, default=ROOT / "results" / "ray_scaling.json")
+    args = p.parse_args(argv)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    data = ROOT / "data"
+    folders = [
+        write_synthetic_sequence(data / f"synthetic_seed{s}_{args.frames}", seed=s, num_frames=args.frames)
+        for s in seeds
+    ]
+    load_before = os.getloadavg()
+    with tempfile.TemporaryDirectory(prefix="ray_scaling_") as tmp:
+        common = ["--path", ",".join(map(str, folders)), "--prior", args.prior, "--no-progress"]
+        sequential = [sys.executable, "-m", "eval", *common, "--out", f"{tmp}/sequential"]
+        ray_args = [*common, "--out", f"{tmp}/ray", "--ray", "auto"]
+        on_ray = [sys.executable, "-c", RAY_DRIVER, str(args.workers), *ray_args]
+        seconds = {"sequential": _timed(sequential), "ray": _timed(on_ray)}
+        per_sequence, equal = {}, True
+        for f in folders:
+            runs = {k: json.loads((Path(tmp) / k / f.name / "metrics.json").read_text()) for k in seconds}
+            scores = [{k: v for k, v in m.items() if k not in RUN_RECORD} for m in runs.values()]
+            equal &= scores[0] == scores[1]
+            per_sequence[f.name] = {k: round(m["wall_time_s"], 1) for k, m in runs.items()}
+    given = sys.argv[1:] if argv is None else argv
+    paths = ",".join(str(f.relative_to(ROOT)) for f in folders)
+    record = {
+        "command": shlex.join(["python", "-m", "eval.ray_scaling", *given]),
+        "machine": machine_record(),
+        "commit": _commit(),
+        "sequences": [f.name for f in folders],
+        "frames": args.frames,
+        "prior": args.prior,
+        "ray_workers": args.workers,
+        "runs": {
+            "sequential": shlex.join(["python", "-m", "eval", "--path", paths, *common[2:], "--out", "TMP"]),
+            "ray": f"the same with --ray auto, in a process that first ran ray.init(num_cpus={args.workers})",
+        },
+        "wall_time_s": {k: round(v, 1) for k, v in seconds.items()},
+        "speedup": round(seconds["sequential"] / seconds["ray"], 3),
+        "per_sequence_wall_time_s": per_sequence,
+        "metrics_equal": equal,
+        "load_average_1min": {"before": round(load_before[0], 2), "after": round(os.getloadavg()[0], 2)},
+    }
+    with atomic_file(args.out) as tmp_file:
+        tmp_file.write_text(json.dumps(record, indent=1) + "\n")
+    print(json.dumps(record, indent=1))
+    return 0 if equal else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
