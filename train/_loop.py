@@ -3,9 +3,9 @@
 Data parallel over every device of the run: one host's, or under ``jax.distributed`` (train/_distributed.py)
 all processes' together. Each process builds only its rows of every global batch (``Trainer.local_rows``)
 and the global array is assembled from them (``jax.make_array_from_process_local_data``); the state is
-replicated, so every process steps the same parameters. Orbax writes each checkpoint once (the
-replicated arrays from one process, behind its own barriers); the log, ``latest.msgpack`` and the export
-are written by process 0 alone.
+replicated, so every process steps the same parameters. Orbax writes each checkpoint once,
+collectively (every process calls save; each array's data is written by one of them, behind orbax's own
+barriers); the log, ``latest.msgpack`` and the export are written by process 0 alone.
 """
 
 from __future__ import annotations
@@ -154,11 +154,11 @@ class Trainer:
             raise TrainError(f"batch size {tc.batch_size} is not divisible by the {n} devices")
         # This process's rows of a global batch: those its devices hold (contiguous, as make_array_from_
         # process_local_data wants them). One process: all rows.
-        starts = sorted(
+        spans = sorted(
             (i.start or 0, i.stop or tc.batch_size)
             for (i,) in self.batch_sharding.addressable_devices_indices_map((tc.batch_size,)).values()
         )
-        self.local_rows = slice(starts[0][0], starts[-1][1])
+        self.local_rows = slice(spans[0][0], spans[-1][1])
         # Host copies: the step donates its input buffers, so never alias the caller's arrays.
         variables = jax.tree.map(lambda a: np.array(a, copy=True), variables)
         self.tx = make_optimizer(tc, variables["params"])
