@@ -3,9 +3,10 @@ against the same run as tasks on a local Ray cluster of ``--workers`` CPUs, on t
 
 The sequences are synthetic scenes of different seeds (written under data/, as the default scene is).
 Each run is a fresh process, its start, imports and compilations included (every Ray worker compiles its
-own programs; the sequential run compiles once). Both runs' metrics are checked to be equal. Writes
-``--out`` (results/ray_scaling.json) with the command, machine, commit and the load average (the
-machine may be shared: a busy one slows both runs).
+own programs; the sequential run compiles once). ``--repeats`` pairs, the order alternating (the
+machine may be shared: a busy spell slows whichever run it falls on), each run's 1-minute load average
+recorded before it. Both runs' metrics are checked to be equal. Writes ``--out``
+(results/ray_scaling.json) with the command, machine and commit.
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=24, help="frames per sequence")
     p.add_argument("--workers", type=int, default=2, help="CPUs of the local Ray cluster")
     p.add_argument("--prior", default="network", choices=("network", "uniform"))
+    p.add_argument("--repeats", type=int, default=2, help="pairs of runs, the order alternating")
     p.add_argument("--out", type=Path, default=ROOT / "results" / "ray_scaling.json")
     args = p.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -65,19 +67,30 @@ def main(argv=None) -> int:
         write_synthetic_sequence(data / f"synthetic_seed{s}_{args.frames}", seed=s, num_frames=args.frames)
         for s in seeds
     ]
-    load_before = os.getloadavg()
-    with tempfile.TemporaryDirectory(prefix="ray_scaling_") as tmp:
-        common = ["--path", ",".join(map(str, folders)), "--prior", args.prior, "--no-progress"]
-        sequential = [sys.executable, "-m", "eval", *common, "--out", f"{tmp}/sequential"]
-        ray_args = [*common, "--out", f"{tmp}/ray", "--ray", "auto"]
-        on_ray = [sys.executable, "-c", RAY_DRIVER, str(args.workers), *ray_args]
-        seconds = {"sequential": _timed(sequential), "ray": _timed(on_ray)}
-        per_sequence, equal = {}, True
-        for f in folders:
-            runs = {k: json.loads((Path(tmp) / k / f.name / "metrics.json").read_text()) for k in seconds}
-            scores = [{k: v for k, v in m.items() if k not in RUN_RECORD} for m in runs.values()]
-            equal &= scores[0] == scores[1]
-            per_sequence[f.name] = {k: round(m["wall_time_s"], 1) for k, m in runs.items()}
+    common = ["--path", ",".join(map(str, folders)), "--prior", args.prior, "--no-progress"]
+    pairs, equal = [], True
+    for repeat in range(args.repeats):
+        with tempfile.TemporaryDirectory(prefix="ray_scaling_") as tmp:
+            commands = {
+                "sequential": [sys.executable, "-m", "eval", *common, "--out", f"{tmp}/sequential"],
+                "ray": [
+                    sys.executable, "-c", RAY_DRIVER, str(args.workers), *common, "--out", f"{tmp}/ray",
+                    "--ray", "auto",
+                ],
+            }  # fmt: skip
+            pair: dict = {"load_average_1min": {}, "wall_time_s": {}}
+            for kind in sorted(commands, reverse=repeat % 2 == 1):
+                pair["load_average_1min"][kind] = round(os.getloadavg()[0], 2)
+                pair["wall_time_s"][kind] = round(_timed(commands[kind]), 1)
+            per_sequence = pair["per_sequence_wall_time_s"] = {}
+            for f in folders:
+                runs = {k: json.loads((Path(tmp, k, f.name, "metrics.json")).read_text()) for k in commands}
+                scores = [{k: v for k, v in m.items() if k not in RUN_RECORD} for m in runs.values()]
+                equal &= scores[0] == scores[1]
+                per_sequence[f.name] = {k: round(m["wall_time_s"], 1) for k, m in runs.items()}
+            pair["speedup"] = round(pair["wall_time_s"]["sequential"] / pair["wall_time_s"]["ray"], 3)
+            pairs.append(pair)
+    best = {k: min(p["wall_time_s"][k] for p in pairs) for k in ("sequential", "ray")}
     given = sys.argv[1:] if argv is None else argv
     paths = ",".join(str(f.relative_to(ROOT)) for f in folders)
     record = {
@@ -92,11 +105,11 @@ def main(argv=None) -> int:
             "sequential": shlex.join(["python", "-m", "eval", "--path", paths, *common[2:], "--out", "TMP"]),
             "ray": f"the same with --ray auto, in a process that first ran ray.init(num_cpus={args.workers})",
         },
-        "wall_time_s": {k: round(v, 1) for k, v in seconds.items()},
-        "speedup": round(seconds["sequential"] / seconds["ray"], 3),
-        "per_sequence_wall_time_s": per_sequence,
+        "pairs": pairs,
+        # The least-disturbed run of each kind (a shared machine only ever slows a run down).
+        "best_wall_time_s": best,
+        "speedup_of_best": round(best["sequential"] / best["ray"], 3),
         "metrics_equal": equal,
-        "load_average_1min": {"before": round(load_before[0], 2), "after": round(os.getloadavg()[0], 2)},
     }
     with atomic_file(args.out) as tmp_file:
         tmp_file.write_text(json.dumps(record, indent=1) + "\n")

@@ -257,19 +257,28 @@ def reconstruction_section(name: str, r: dict) -> list[str]:
 
 def ray_scaling_section(r: dict) -> list[str]:
     """``python -m eval.ray_scaling``: one multi-sequence eval, sequentially and on a local Ray cluster."""
-    m, t, load = r["machine"], r["wall_time_s"], r["load_average_1min"]
-    equal = "yes" if r["metrics_equal"] else "no"
-    return [
+    m, best = r["machine"], r["best_wall_time_s"]
+    lines = [
         "### Several sequences on Ray (`python -m eval.ray_scaling`)",
         "",
-        f"`{r['command']}` at {r['commit'][:12]} on {m['cpu']} ({m['cpu_count']} cores; 1-min load average "
-        f"{load['before']} before, {load['after']} after): {len(r['sequences'])} synthetic sequences of "
-        f"{r['frames']} frames ({r['prior']} prior) took {t['sequential']:.1f} s one after another and "
-        f"{t['ray']:.1f} s as tasks on a {r['ray_workers']}-CPU local Ray cluster: {r['speedup']:.2f}x (each "
-        "run a fresh process, start and compilation included; every Ray worker compiles for itself). "
-        f"Metrics equal: {equal}.",
+        f"`{r['command']}` at {r['commit'][:12]} on {m['cpu']} ({m['cpu_count']} cores, shared): "
+        f"{len(r['sequences'])} synthetic sequences of {r['frames']} frames ({r['prior']} prior), one after "
+        f"another and as tasks on a {r['ray_workers']}-CPU local Ray cluster, each a fresh process (start "
+        "and compilation included; every Ray worker compiles for itself). Best of each: "
+        f"{best['sequential']:.1f} s against {best['ray']:.1f} s, {r['speedup_of_best']:.2f}x. Metrics "
+        f"equal: {'yes' if r['metrics_equal'] else 'no'}.",
         "",
+        "| pair | sequential (s) | Ray (s) | speedup | 1-min load average before each |",
+        "|---|---|---|---|---|",
     ]
+    for i, pair in enumerate(r["pairs"], start=1):
+        t, load = pair["wall_time_s"], pair["load_average_1min"]
+        first = next(iter(t))
+        lines.append(
+            f"| {i} ({first} first) | {t['sequential']:.1f} | {t['ray']:.1f} | {pair['speedup']:.2f} "
+            f"| {load['sequential']} / {load['ray']} |"
+        )
+    return lines + [""]
 
 
 def render(results: Path) -> str:
