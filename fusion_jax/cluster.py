@@ -45,7 +45,6 @@ class Outcome:
     value: Any = None
     stdout: str = ""
     stderr: str = ""
-    where: str = ""  # the host that ran it
 
     @property
     def ok(self) -> bool:
@@ -80,8 +79,6 @@ class _Tee(io.TextIOBase):
 
 def _call(fn, args, capture: bool) -> dict:
     """Run one task; ``capture``: its stdout and stderr are returned, not printed (a Ray worker's)."""
-    import socket
-
     out = io.StringIO() if capture else sys.stdout
     err = io.StringIO() if capture else _Tee(sys.stderr)
     code, value = 1, None
@@ -96,7 +93,6 @@ def _call(fn, args, capture: bool) -> dict:
         "value": value,
         "stdout": out.getvalue() if capture else "",
         "stderr": text,
-        "where": socket.gethostname(),
     }
 
 
