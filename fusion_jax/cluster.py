@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
+import socket
 import sys
 import traceback
 from collections.abc import Callable, Iterable
@@ -105,6 +106,7 @@ def connect(address: str):
         raise ClusterError("--ray needs Ray: pip install -e '.[cluster]' (or pip install ray)") from None
     if ray.is_initialized():  # a caller (a test, a notebook) already connected
         return ray, False
+    _reachable(address)
     try:
         ray.init(
             address=None if address == "auto" else address,
@@ -116,6 +118,20 @@ def connect(address: str):
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise ClusterError(f"--ray {address}: cannot connect to the Ray cluster: {first}") from None
     return ray, True
+
+
+def _reachable(address: str) -> None:
+    """A HOST:PORT (a head's GCS, ``ray://HOST:PORT`` a Ray client server) that accepts no connection is
+    an error at once: ``ray.init`` would retry it for minutes."""
+    if address == "auto":
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not (host and port.isdigit()):
+        raise ClusterError(f"--ray {address}: expected auto, HOST:PORT or ray://HOST:PORT")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=10).close()
+    except OSError as e:
+        raise ClusterError(f"--ray {address}: no Ray cluster answers there ({e.strerror or e})") from None
 
 
 def run_tasks(

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import socket
 from pathlib import Path
 
 import cv2
@@ -84,12 +85,18 @@ def test_eval_sequences_on_ray_equal_the_sequential_run(sequences, tmp_path, cap
 
 
 def test_eval_sequences_bad_lists(sequences, tmp_path, capsys):
+    pytest.importorskip("ray", reason="the [cluster] extra (Ray) is not installed")
     a, b = sequences
     same = tmp_path / "other" / a.name
     shutil.copytree(a, same)
+    with socket.socket() as s:  # a port that nothing listens on once closed
+        s.bind(("127.0.0.1", 0))
+        closed = f"127.0.0.1:{s.getsockname()[1]}"
     for argv, needle in [
         (["--path", f"{a},,{b}"], "an empty entry between commas"),
         (["--path", f"{a},{same}"], "sequences of the same name (tiny11) would share OUT/<name>"),
+        (["--path", f"{a},{b}", "--ray", closed], f"--ray {closed}: no Ray cluster answers there"),
+        (["--path", str(a), "--ray", "head"], "--ray head: expected auto, HOST:PORT or ray://HOST:PORT"),
     ]:
         assert eval_main([*argv, "--out", str(tmp_path / "r"), "--no-progress"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
