@@ -9,7 +9,6 @@ import argparse
 import dataclasses
 import math
 import os
-import platform
 import re
 import shlex
 import sys
@@ -25,6 +24,8 @@ from fusion_jax.data import (
     resolve_tum_sequence,
     write_synthetic_sequence,
 )
+
+from .provenance import machine_record
 
 SYNTHETIC_DEFAULT = "synthetic"
 SYNTHETIC_FRAMES = 40
@@ -95,6 +96,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("fitted", "paper"),
         help="likelihood calibration: the checkpoint's fitted one (default; the paper's model when it has "
         "none) or the paper's (raw network prior, softmax(-SSD / 2) per frame, independent frames)",
+    )
+    p.add_argument(
+        "--no-scale-adapt",
+        action="store_true",
+        help="keep the network's metric scale (the paper's prior); default: the checkpoint's fitted "
+        "scale-adaptive prior, whose scale each keyframe estimates from its frames",
     )
     p.add_argument(
         "--strict",
@@ -205,32 +212,6 @@ def _safe_name(args) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
 
 
-def machine_record() -> dict[str, str | int]:
-    """The machine a result was measured on (recorded next to every number the README shows)."""
-    import jax
-
-    d = jax.devices()[0]
-    return {
-        "device": f"{d.platform}:{d.device_kind}",
-        "cpu": cpu_model(),
-        "cpu_count": os.cpu_count() or 0,
-        "machine": platform.machine(),
-        "jax": jax.__version__,
-    }
-
-
-def cpu_model() -> str:
-    """The CPU's model name (Linux's /proc/cpuinfo, else ``platform.processor()``): two 2-core machines
-    of this project differed 1.8x in speed, so a time is only comparable with its CPU named."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def _run(args, out_root: Path, argv=None) -> int:
     from .priors import make_prior_source
     from .report import markdown_tables, write_report
@@ -243,7 +224,9 @@ def _run(args, out_root: Path, argv=None) -> int:
         name, sequence = load_sequence(args, config)
         prior_source = make_prior_source(args.prior, config, args.checkpoint)
         if args.calibration == "paper":
-            prior_source.calibration, prior_source.calibration_name = None, "paper"
+            prior_source.calibration, prior_source.calibration_name = fj.PaperLikelihood(), "paper"
+        if args.no_scale_adapt:
+            prior_source.scale_model, prior_source.scale_name = fj.FixedScale(), "fixed"
         lambda_normal = next(
             lam
             for lam in (args.lambda_normal, prior_source.lambda_normal, fj.NormalRegulariser.paper_weight)

@@ -6,7 +6,7 @@ Each run is a fresh process, its start, imports and compilations included (every
 own programs; the sequential run compiles once). ``--repeats`` pairs, the order alternating (the
 machine may be shared: a busy spell slows whichever run it falls on), each run's 1-minute load average
 recorded before it. Both runs' metrics are checked to be equal. Writes ``--out``
-(results/ray_scaling.json) with the command, machine and commit.
+(results/ray_scaling.json) with its provenance (``eval.provenance``).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from pathlib import Path
 
 from fusion_jax.data import atomic_file, write_synthetic_sequence
 
-from .cli import machine_record
+from .provenance import command_line, provenance
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN_RECORD = ("wall_time_s", "stage_times_s", "command", "machine")
@@ -40,16 +40,6 @@ def _timed(cmd: list[str]) -> float:
     if r.returncode != 0:
         raise SystemExit(f"error: {shlex.join(cmd)} exited {r.returncode}: {r.stderr.strip()[-2000:]}")
     return took
-
-
-def _commit() -> str:
-    def git(*a):
-        return subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True)
-
-    head, dirty = git("rev-parse", "HEAD"), git("status", "--porcelain", "--untracked-files=no")
-    if head.returncode != 0:
-        return "unknown"
-    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
 def main(argv=None) -> int:
@@ -91,12 +81,9 @@ def main(argv=None) -> int:
             pair["speedup"] = round(pair["wall_time_s"]["sequential"] / pair["wall_time_s"]["ray"], 3)
             pairs.append(pair)
     best = {k: min(p["wall_time_s"][k] for p in pairs) for k in ("sequential", "ray")}
-    given = sys.argv[1:] if argv is None else argv
     paths = ",".join(str(f.relative_to(ROOT)) for f in folders)
     record = {
-        "command": shlex.join(["python", "-m", "eval.ray_scaling", *given]),
-        "machine": machine_record(),
-        "commit": _commit(),
+        **provenance(command_line("eval.ray_scaling", argv)),
         "sequences": [f.name for f in folders],
         "frames": args.frames,
         "prior": args.prior,

@@ -239,16 +239,19 @@ def _reconstruct_task(namespace: dict) -> tuple[int, Any]:
 
 
 def reconstruct_folders(args) -> int:
-    """``fusion-jax reconstruct`` over ``args.images`` (a list of folders): OUT/<folder name> each (the
-    default OUT: results/reconstruction), sequentially or as Ray tasks (``args.ray``). The options are
+    """``fusion-jax reconstruct`` over ``args.images`` (a list of folders or videos): OUT/<scene name> each
+    (``cli.scene_name``; the default OUT: results/reconstruction), sequentially or as Ray tasks
+    (``args.ray``). The options are
     every scene's; a relative ``--poses`` / ``--intrinsics`` is taken from each IMAGES folder (a file in it,
     or beside it as ``../traj.txt``)."""
+    from .cli import scene_name
+
     folders = [Path(f) for f in args.images]
-    names = [f.resolve().name for f in folders]
+    names = [scene_name(f) for f in folders]
     clash = sorted({n for n in names if names.count(n) > 1})
     if clash:
         same = ", ".join(clash)
-        print(f"error: IMAGES folders of the same name ({same}) would share OUT/<name>", file=sys.stderr)
+        print(f"error: IMAGES of the same scene name ({same}) would share OUT/<name>", file=sys.stderr)
         return 2
     tasks = []
     for folder, name in zip(folders, names, strict=True):

@@ -26,7 +26,7 @@ def test_paper_calibration_matches_the_default_mapper():
     b = fj.init_keyframe(image, np.eye(4), prior, CONFIG, calibration=paper)
     for _ in range(2):
         a = fj.add_frame(a, reference, pose, k, CONFIG)
-        b = fj.add_frame(b, reference, pose, k, CONFIG, calibration=paper)
+        b = fj.add_frame(b, reference, pose, k, CONFIG)
     np.testing.assert_allclose(np.asarray(a.probabilities), np.asarray(b.probabilities), atol=1e-5)
     # The next keyframe, fused with the warped volume: the same with gamma = 1; gamma = 0 ignores it.
     a2 = fj.init_keyframe(reference, pose, prior, CONFIG, previous=a, intrinsics=k)
@@ -35,12 +35,19 @@ def test_paper_calibration_matches_the_default_mapper():
     off = fj.FusionCalibration(warp_weight=1e-6)
     c2 = fj.init_keyframe(reference, pose, prior, CONFIG, previous=a, intrinsics=k, calibration=off)
     np.testing.assert_allclose(np.asarray(c2.probabilities), np.asarray(prior.probabilities), atol=1e-4)
-    # A tempered prior is flatter; a fitted calibration changes the fused volume.
+    # A tempered prior is the keyframe's volume before any frame: q = 0.9 softmax(log p / 4) + 0.1 / K,
+    # written out in float64, and flatter than the untempered keyframe (also before any frame).
     hot = fj.FusionCalibration(prior_temperature=4.0, prior_uniform_weight=0.1, photometric_temperature=8.0)
     c = fj.init_keyframe(image, np.eye(4), prior, CONFIG, calibration=hot)
-    assert float(jnp.mean(fj.entropy(c.probabilities))) > float(jnp.mean(fj.entropy(a.probabilities))) - 1e-3
-    assert float(jnp.min(c.probabilities)) >= 0.1 / 16 - 1e-7  # the uniform mixture is a floor
-    assert int(fj.add_frame(c, reference, pose, k, CONFIG, calibration=hot).frames_fused) == 1
+    untempered = fj.init_keyframe(image, np.eye(4), prior, CONFIG)
+    log_p = np.log(np.asarray(prior.probabilities, np.float64)) / 4.0
+    q = np.exp(log_p - log_p.max(-1, keepdims=True))
+    q = 0.9 * q / q.sum(-1, keepdims=True) + 0.1 / 16
+    np.testing.assert_allclose(np.asarray(c.probabilities), q, rtol=1e-4, atol=1e-6)
+    entropy = [float(jnp.mean(fj.entropy(v.probabilities))) for v in (c, untempered)]
+    flatter = entropy[0] - entropy[1]
+    assert flatter > 0.3, flatter
+    assert int(fj.add_frame(c, reference, pose, k, CONFIG).frames_fused) == 1
 
 
 def test_calibration_values_round_trip_and_are_checked():
@@ -51,11 +58,9 @@ def test_calibration_values_round_trip_and_are_checked():
         fj.FusionCalibration.from_dict({"prior_temperature": 0.0})
     with pytest.raises(ValueError, match="unknown"):
         fj.FusionCalibration.from_dict({"temperature": 1.0})
-    state = fj.init_keyframe(np.zeros((24, 32, 3)), np.eye(4), fj.uniform_prior(CONFIG), CONFIG)
-    k = fj.Intrinsics(27.0, 27.0, 15.5, 11.5)
     # A wrong type: the mapper's ValueError, or the suite's runtime type check before it.
     with pytest.raises((ValueError, TypeError), match="calibration"):
-        fj.add_frame(state, np.zeros((24, 32, 3)), np.eye(4), k, CONFIG, calibration={})
+        fj.init_keyframe(np.zeros((24, 32, 3)), np.eye(4), fj.uniform_prior(CONFIG), CONFIG, calibration={})
 
 
 def _reference_log_likelihood(ssd, valid, n, c: fj.FusionCalibration):
@@ -196,7 +201,7 @@ def test_epipolar_steps_hand_computed():
     prior = fj.Prior(jax.nn.softmax(logits), fj.uniform_prior(CONFIG).normals, jnp.zeros((24, 32)))
     cal = fj.FusionCalibration(parallax_scale=1.0)
     state = fj.init_keyframe(image, np.eye(4), prior, CONFIG, calibration=cal)
-    rotated = fj.add_frame(state, jnp.roll(image, 2, axis=1), turn.inverse(), k, CONFIG, calibration=cal)
+    rotated = fj.add_frame(state, jnp.roll(image, 2, axis=1), turn.inverse(), k, CONFIG)
     np.testing.assert_allclose(np.asarray(rotated.probabilities), np.asarray(state.probabilities), atol=1e-5)
-    moved = fj.add_frame(state, jnp.roll(image, 2, axis=1), shift.inverse(), k, CONFIG, calibration=cal)
+    moved = fj.add_frame(state, jnp.roll(image, 2, axis=1), shift.inverse(), k, CONFIG)
     assert float(jnp.max(jnp.abs(moved.probabilities - state.probabilities))) > 1e-2

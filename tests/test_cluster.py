@@ -112,8 +112,8 @@ def test_reconstruct_several_folders(scene, tmp_path, capsys):  # noqa: F811
         shutil.copytree(root / "images", folder)
         for f in ("traj.txt", "K.txt"):
             shutil.copy(root / f, folder.parent / f)
-    missing = tmp_path / "room_c" / "frames"
-    common = ["--prior", "uniform", "--resolution", "64x48", "--no-progress"]
+    missing = tmp_path / "room_c" / "rgb"
+    common = ["--prior", "uniform", "--resolution", "64x48", "--no-progress", "--no-mesh", "--no-viewer"]
     argv = ["reconstruct", str(folders[0]), str(missing), str(folders[1]), "--poses", "../traj.txt"]
     code = fusion_main([*argv, "--intrinsics", "../K.txt", "--out", str(tmp_path / "out"), *common])
     out, err = capsys.readouterr()
@@ -121,7 +121,8 @@ def test_reconstruct_several_folders(scene, tmp_path, capsys):  # noqa: F811
     assert _error_lines(err)[-1] == f"error: 1 of 3 scenes failed: {missing}; the others' results are kept"
     assert any(line.startswith(f"error: {missing}: ") for line in _error_lines(err))
     assert "reconstructed 2 of 3 scenes" in out
-    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["images", "rgb"]
+    # Each in OUT/<scene name>: the folder above a generically named image folder.
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["room_a", "room_b"]
 
     # Each scene's folder is what the single-folder command writes for it.
     args = FORMATS["tum"](root)
@@ -129,14 +130,15 @@ def test_reconstruct_several_folders(scene, tmp_path, capsys):  # noqa: F811
     capsys.readouterr()
     single = json.loads((tmp_path / "single" / "summary.json").read_text())
     for folder in folders:
-        got = json.loads((tmp_path / "out" / folder.name / "summary.json").read_text())
+        scene = tmp_path / "out" / folder.parent.name
+        got = json.loads((scene / "summary.json").read_text())
         assert got["keyframes"] == single["keyframes"] and got["points"] == single["points"] > 0
         assert got["images"] == str(folder) and got["poses"] == str(folder / "../traj.txt")
         for kf in single["keyframes"]:
             for kind in ("depth", "uncertainty"):
                 np.testing.assert_array_equal(
-                    np.load(tmp_path / "out" / folder.name / kind / f"{kf['stem']}.npy"),
+                    np.load(scene / kind / f"{kf['stem']}.npy"),
                     np.load(tmp_path / "single" / kind / f"{kf['stem']}.npy"),
                 )
-            preview = tmp_path / "out" / folder.name / "preview" / f"{kf['stem']}.png"
+            preview = scene / "preview" / f"{kf['stem']}.png"
             assert cv2.imread(str(preview)).shape == (48, 3 * 64, 3)

@@ -4,6 +4,7 @@ and a few real HoloLens frames."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import os
@@ -23,7 +24,7 @@ from _suite import sigint_for_children
 from test_data_posed import tum_line, write_colmap, write_k, write_matrices
 
 import fusion_jax as fj
-from fusion_jax.cli import main
+from fusion_jax.cli import BAR, main
 from fusion_jax.data import Fit, load_dvmvs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,9 +64,9 @@ def scene(tmp_path_factory):
     write_matrices(root / "w2c.txt", np.linalg.inv(poses))
     write_k(root / "K.txt", SOURCE_K)
     fx, fy, cx, cy = SOURCE_K
-    write_colmap(
-        root / "sparse", names, poses, f"1 PINHOLE {SOURCE[0]} {SOURCE[1]} {fx} {fy} {cx + 0.5} {cy + 0.5}"
-    )
+    camera = f"1 PINHOLE {SOURCE[0]} {SOURCE[1]} {fx} {fy} {cx + 0.5} {cy + 0.5}"
+    write_colmap(root / "sparse", names, poses, camera)
+    write_colmap(root / "sparse_missing_one", names[:-1], poses[:-1], camera)
     dv = root / "dvmvs"
     (dv / "images").mkdir(parents=True)
     for name, img in zip(names, images, strict=True):
@@ -107,15 +108,16 @@ def test_library_reconstruct_and_point_cloud_on_a_plane():
     assert kf.depth.shape == kf.std.shape == (48, 64) and isinstance(kf.converged, bool)
     assert kf.frames_fused >= 1 and np.all(kf.std >= 0) and np.all(np.isfinite(kf.std))
     assert l1_rel(kf.depth, true_depth(poses[kf.index], k)) < 0.05
-    xyz, rgb, conf = fj.point_cloud(result, arrays, poses, k, max_std=0.5)
+    xyz, rgb, conf = fj.point_cloud(result, arrays, poses, k, max_relative_std=0.25)
     assert len(xyz) > 500 and rgb.dtype == np.uint8 and np.all((conf > 0) & (conf <= 1))
     off_plane = np.abs(xyz.astype(np.float64) @ PLANE.normal - PLANE.offset)
     assert np.median(off_plane) < 0.05
-    # Our check, or first the suite's runtime shape checking (jaxtyping + beartype) as a TypeError.
-    with pytest.raises(
-        (ValueError, TypeError), match=r"poses: got shape \(5, 4, 4\), need \(6, 4, 4\)|poses"
-    ):
+    # Our check, or first the suite's runtime shape checking (jaxtyping + beartype) as a TypeError; ours
+    # alone is tested by the uninstrumented run of test_core_validation.py ("reconstruct poses count").
+    with pytest.raises((ValueError, TypeError)) as e:
         fj.reconstruct(arrays, poses[:5], k, lambda image: uniform, SMALL)
+    if isinstance(e.value, ValueError):
+        assert str(e.value).startswith("poses: got shape (5, 4, 4), need (6, 4, 4)"), e.value
 
 
 def test_shipped_network_at_small_size():
@@ -124,22 +126,16 @@ def test_shipped_network_at_small_size():
     arrays = np.stack([fit.color(i.astype(np.float32) / 255) for i in images[:3]])
     config = fj.FusionConfig(width=64, height=48)
     normals = functools.partial(fj.NormalRegulariser.from_prior, weight=100.0)  # a calibrated λ
-    result = fj.reconstruct(arrays, poses[:3], fitted_k(), None, config, regulariser=normals)
+    network, _ = fj.shipped_network_prior(config)
+    result = fj.reconstruct(arrays, poses[:3], fitted_k(), network, config, regulariser=normals)
     assert result.prior == "network" and result.config == config
     kf = result.keyframes[0]
     assert np.all((kf.depth >= config.min_depth) & (kf.depth <= config.max_depth))
     assert l1_rel(kf.depth, true_depth(poses[0], fitted_k())) < 0.3
-    # The network's fitted likelihood calibration is the default, as its lambda: the paper's model gives
+    # The network's fitted likelihood calibration is its model's, as its lambda: the paper's model gives
     # another (sharper) volume.
-    paper = fj.reconstruct(
-        arrays,
-        poses[:3],
-        fitted_k(),
-        None,
-        config,
-        regulariser=normals,
-        calibration=fj.FusionCalibration.paper(),
-    )
+    paper_model = dataclasses.replace(network, likelihood=fj.PaperLikelihood(), scale=fj.FixedScale())
+    paper = fj.reconstruct(arrays, poses[:3], fitted_k(), paper_model, config, regulariser=normals)
     assert not np.allclose(paper.keyframes[0].std, kf.std, atol=1e-3)
     assert float(np.median(paper.keyframes[0].std)) < float(np.median(kf.std))
 
@@ -178,7 +174,7 @@ def test_cli_each_pose_format(scene, tmp_path, capsys, fmt):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == N and summary["format"] == fmt.split("_")[0]
     assert summary["matched_by"] == {"tum": "timestamps", "colmap": "name"}.get(fmt, "order")
-    assert set(summary["timings_s"]) == {"load", "reconstruct", "write", "total"}
+    assert set(summary["timings_s"]) == {"load", "reconstruct", "mesh", "write", "total"}
     assert summary["settings"]["crop_box"] == [10, 0, 80, 60]
     cal = summary["settings"]["likelihood_calibration"]  # the fitted one belongs to the network's prior
     if summary["settings"]["prior"] == "uniform":
@@ -197,7 +193,7 @@ def test_cli_each_pose_format(scene, tmp_path, capsys, fmt):
         assert png.dtype == np.uint16 and np.array_equal(png, np.round(depth * 1000).astype(np.uint16))
         std_png = cv2.imread(str(out / "uncertainty" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
         assert std_png.dtype == np.uint16 and np.abs(std_png / 1000.0 - std).max() <= 5e-4
-        assert cv2.imread(str(out / "preview" / f"{stem}.png")).shape == (48, 3 * 64, 3)
+        assert cv2.imread(str(out / "preview" / f"{stem}.png")).shape == (48 + BAR, 3 * 64, 3)
         assert l1_rel(depth, true_depth(poses[kf["index"]], k)) < 0.05
     # The PLY read back with a real reader: the declared layout, the points on the plane.
     ply = plyfile.PlyData.read(str(out / "cloud.ply"))
@@ -251,6 +247,14 @@ def _bad(root: Path, tmp: Path, case: str) -> list[str]:
         return [str(images), "--poses", str(root / "c2w.txt"), "--format", "matrices", *k]
     if case == "no intrinsics":
         return [str(images), "--poses", str(root / "c2w.txt"), "--format", "matrices"]
+    if case == "empty folder":
+        (tmp / "empty").mkdir()
+        return [str(tmp / "empty"), "--poses", str(root / "c2w.txt"), *k]
+    if case == "unregistered image":
+        return [str(images), "--poses", str(root / "sparse_missing_one")]
+    if case == "video cannot be opened":
+        (tmp / "clip.mp4").write_bytes(b"not a video at all")
+        return [str(tmp / "clip.mp4")]
     if case == "bad quaternion":
         lines = (root / "traj.txt").read_text().splitlines()
         (tmp / "t.txt").write_text("\n".join(lines[:1] + ["1.1 0 0 0 0 0 0.2 1.3"] + lines[2:]) + "\n")
@@ -266,6 +270,9 @@ BAD = {
     "mixed sizes": r"images of mixed sizes: .*1\.500000\.png is 120x60, 1\.000000\.png is 100x60",
     "no intrinsics": r"--format matrices needs intrinsics",
     "bad quaternion": r"t\.txt:2: quaternion norm is 1\.315",
+    "empty folder": r"no PNG or JPG images in .*empty",
+    "unregistered image": r"1\.500000\.png: no pose in .*sparse_missing_one \(1 of 6 images have none",
+    "video cannot be opened": r"cannot open video .*clip\.mp4",
 }
 
 
@@ -277,7 +284,19 @@ def test_cli_bad_input_one_line_exit_2_output_untouched(scene, tmp_path, capsys,
     out.mkdir()
     (out / "old.txt").write_text("previous run")
     try:
-        rc = main(["reconstruct", *args, "--out", str(out), "--prior", "uniform", "--resolution", "64x48"])
+        rc = main(
+            [
+                "reconstruct",
+                *args,
+                "--out",
+                str(out),
+                "--overwrite",
+                "--prior",
+                "uniform",
+                "--resolution",
+                "64x48",
+            ]
+        )
     except SystemExit as e:  # argparse's errors
         rc = e.code
     _, err = capsys.readouterr()
@@ -295,6 +314,7 @@ def test_console_entry_interrupted_leaves_output_unchanged(scene, tmp_path):
     out.mkdir()
     (out / "old.txt").write_text("previous run")
     args = [sys.executable, "-m", "fusion_jax.cli", "reconstruct", *FORMATS["dvmvs"](root), "--out", str(out)]
+    args += ["--overwrite"]
     args += ["--prior", "uniform", "--resolution", "64x48"]
     with sigint_for_children():
         proc = subprocess.Popen(args, cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.PIPE)
@@ -338,6 +358,41 @@ def test_hololens_few_frames_against_ground_truth(shared_data, tmp_path, capsys)
     assert len(ply["vertex"].data) == summary["points"] > 0
 
 
+def test_existing_output_needs_overwrite_and_the_default_is_named_after_the_scene(scene, tmp_path, capsys):
+    from fusion_jax.cli import scene_name
+
+    root, _, _ = scene
+    assert scene_name(root / "images") == root.name and scene_name(root / "dvmvs") == "dvmvs"
+    assert scene_name(tmp_path / "kitchen" / "dense" / "images") == "kitchen"
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "old.txt").write_text("previous run")
+    rc, _, err = run_cli([*FORMATS["dvmvs"](root), "--out", str(out)], capsys)
+    assert (
+        rc == 2
+        and err.strip() == f"error: {out} exists; pass --overwrite to replace it, or --out another folder"
+    )
+    assert sorted(os.listdir(out)) == ["old.txt"]
+
+
+def test_poses_in_other_units_warn_of_an_empty_cloud(scene, tmp_path, capsys):
+    """Poses in centimetres (x100): the scene lies beyond the 12 m depth range, the cloud is (nearly)
+    empty, and stderr says why (depths at the range's end, or all too uncertain) and what to change;
+    the run still writes its outputs (exit 0)."""
+    root, poses, _ = scene
+    scaled = poses.copy()
+    scaled[:, :3, 3] *= 100.0
+    write_matrices(tmp_path / "cm.txt", scaled)
+    out = tmp_path / "out"
+    args = [str(root / "images"), "--poses", str(tmp_path / "cm.txt"), "--intrinsics", str(root / "K.txt")]
+    rc, _, err = run_cli([*args, "--out", str(out), "--no-mesh", "--no-viewer"], capsys)
+    assert rc == 0
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("warning: the cloud has "), err
+    assert "raise --max-std" in lines[0] or "give poses in metres" in lines[0]
+    assert json.loads((out / "summary.json").read_text())["warning"] == lines[0][len("warning: ") :]
+
+
 def test_console_script_and_make_target_are_declared():
     import tomllib
 
@@ -345,3 +400,13 @@ def test_console_script_and_make_target_are_declared():
     assert meta["project"]["scripts"]["fusion-jax"] == "fusion_jax.cli:main"
     assert any(d.startswith("plyfile") for d in meta["project"]["optional-dependencies"]["dev"])
     assert "$(BIN)/fusion-jax reconstruct $(ARGS)" in (ROOT / "Makefile").read_text()
+
+
+def test_readme_usage_block_lists_every_option():
+    from fusion_jax.cli import build_parser
+
+    sub = build_parser()._subparsers._group_actions[0].choices["reconstruct"]
+    options = [o for a in sub._actions for o in a.option_strings if o.startswith("--") and o != "--help"]
+    text = (ROOT / "README.md").read_text()
+    block = text.split(".venv/bin/fusion-jax reconstruct IMAGES", 1)[1].split("```", 1)[0]
+    assert [o for o in options if o not in block] == []
