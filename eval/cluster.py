@@ -37,8 +37,11 @@ def split_sequences(args: argparse.Namespace) -> list[argparse.Namespace]:
 def _evaluate_task(namespace: dict, argv: list[str] | None) -> tuple[int, dict | None]:
     """One sequence, as ``python -m eval`` alone runs it; its metrics.json comes back as the value (so the
     driver has it even where it cannot read the worker's OUT)."""
+    from fusion_jax.data._xla_cache import enable_persistent_cache
+
     from .cli import _safe_name, run_one
 
+    enable_persistent_cache()  # in a Ray worker as in the command (where this repeats its own call)
     args = argparse.Namespace(**namespace)
     code = run_one(args, argv)
     if code != 0:

@@ -2,11 +2,11 @@
 against the same run as tasks on a local Ray cluster of ``--workers`` CPUs, on this machine.
 
 The sequences are synthetic scenes of different seeds (written under data/, as the default scene is).
-Each run is a fresh process, its start, imports and compilations included (every Ray worker compiles its
-own programs; the sequential run compiles once). ``--repeats`` pairs, the order alternating (the
-machine may be shared: a busy spell slows whichever run it falls on), each run's 1-minute load average
-recorded before it. Both runs' metrics are checked to be equal. Writes ``--out``
-(results/ray_scaling.json) with its provenance (``eval.provenance``).
+Each run is a fresh process with an empty compilation cache of its own, its start, imports and
+compilations included (every Ray worker compiles its own programs; the sequential run compiles once).
+``--repeats`` pairs, the order alternating (the machine may be shared: a busy spell slows whichever run
+it falls on), each run's 1-minute load average recorded before it. Both runs' metrics are checked to be
+equal. Writes ``--out`` (results/ray_scaling.json) with its provenance (``eval.provenance``).
 """
 
 from __future__ import annotations
@@ -33,9 +33,12 @@ RAY_DRIVER = (
 )
 
 
-def _timed(cmd: list[str]) -> float:
+def _timed(cmd: list[str], cache: str) -> float:
+    # An empty persistent compilation cache of its own: each run compiles from scratch, whichever ran first.
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env["FUSION_JAX_CACHE_DIR"] = cache
     start = time.perf_counter()
-    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
     took = time.perf_counter() - start
     if r.returncode != 0:
         raise SystemExit(f"error: {shlex.join(cmd)} exited {r.returncode}: {r.stderr.strip()[-2000:]}")
@@ -71,7 +74,7 @@ def main(argv=None) -> int:
             pair: dict = {"load_average_1min": {}, "wall_time_s": {}}
             for kind in sorted(commands, reverse=repeat % 2 == 1):
                 pair["load_average_1min"][kind] = round(os.getloadavg()[0], 2)
-                pair["wall_time_s"][kind] = round(_timed(commands[kind]), 1)
+                pair["wall_time_s"][kind] = round(_timed(commands[kind], f"{tmp}/xla_{kind}"), 1)
             per_sequence = pair["per_sequence_wall_time_s"] = {}
             for f in folders:
                 runs = {k: json.loads((Path(tmp, k, f.name, "metrics.json")).read_text()) for k in commands}

@@ -659,6 +659,9 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from .data._xla_cache import enable_persistent_cache
+
+    enable_persistent_cache()
     if len(args.images) > 1 or args.ray is not None:
         from .cluster import reconstruct_folders
 

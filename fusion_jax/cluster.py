@@ -231,7 +231,9 @@ def _reconstruct_task(namespace: dict) -> tuple[int, Any]:
     import json
 
     from .cli import out_dir, reconstruct_one
+    from .data._xla_cache import enable_persistent_cache
 
+    enable_persistent_cache()  # in a Ray worker as in the command (where this repeats its own call)
     args = argparse.Namespace(**namespace)
     code = reconstruct_one(args)
     summary = out_dir(args) / "summary.json"
