@@ -140,5 +140,6 @@ def test_reconstruct_several_folders(scene, tmp_path, capsys):  # noqa: F811
                     np.load(scene / kind / f"{kf['stem']}.npy"),
                     np.load(tmp_path / "single" / kind / f"{kf['stem']}.npy"),
                 )
-            preview = scene / "preview" / f"{kf['stem']}.png"
-            assert cv2.imread(str(preview)).shape == (48, 3 * 64, 3)
+            name = f"preview/{kf['stem']}.png"
+            previews = [cv2.imread(str(d / name)) for d in (scene, tmp_path / "single")]
+            assert previews[0] is not None and np.array_equal(*previews)
