@@ -1,8 +1,12 @@
-"""`python -m eval`: the paper's three ablation tables for a TUM sequence, or for the embedded default."""
+"""`python -m eval`: the paper's three ablation tables for a TUM sequence, or for the embedded default.
+
+Several sequences (``--seq fr1/xyz,fr1/desk`` or ``--path A,B``): each evaluated as on its own, one after
+another or as Ray tasks (``--ray``), then one combined table (eval/cluster.py)."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import re
@@ -45,6 +49,11 @@ def _argument(parse, ok, message: str):
 positive_int = _argument(int, lambda v: v > 0, "FRAMES must be a positive integer, got {}")
 weight = _argument(float, lambda v: math.isfinite(v) and v >= 0, "a weight must be finite and >= 0, got {}")
 seconds = _argument(float, math.isfinite, "--time-offset must be a finite number of seconds, got {}")
+resolution = _argument(
+    lambda t: tuple(int(x) for x in t.split("x")),
+    lambda wh: len(wh) == 2 and min(wh) >= 8,
+    "--resolution must be WIDTHxHEIGHT (at least 8x8), got {}",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,13 +63,24 @@ def build_parser() -> argparse.ArgumentParser:
         "and warping tables. With no --seq: the embedded synthetic default scene.",
     )
     p.add_argument(
-        "--seq", default=None, help=f"TUM sequence, e.g. fr1/xyz (known: {', '.join(TUM_SEQUENCES)})"
+        "--seq",
+        default=None,
+        help=f"TUM sequence, e.g. fr1/xyz, or several, comma-separated (known: {', '.join(TUM_SEQUENCES)})",
     )
-    p.add_argument("--path", default=None, help="a sequence folder in TUM layout (instead of --seq)")
+    p.add_argument(
+        "--path", default=None, help="a sequence folder in TUM layout, or several, comma-separated"
+    )
     p.add_argument(
         "--tum-root", default=os.environ.get("TUM_ROOT", "data/tum"), help="folder holding TUM sequences"
     )
     p.add_argument("--frames", type=positive_int, default=None, help="use only the first N frames")
+    p.add_argument(
+        "--resolution",
+        type=resolution,
+        default=None,
+        metavar="WIDTHxHEIGHT",
+        help="keyframe resolution (default: the paper's 256x192, what the committed results use)",
+    )
     p.add_argument("--out", default="results", help="results folder (default: results)")
     p.add_argument("--prior", default="network", choices=("network", "uniform"), help="keyframe prior source")
     p.add_argument("--checkpoint", default=None, help="network checkpoint file (default: the shipped one)")
@@ -103,6 +123,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--record",
         action="store_true",
         help="also write the summary OUT/<sequence>.json that `make readme` renders (the committed results)",
+    )
+    p.add_argument(
+        "--ray",
+        default=None,
+        metavar="auto|ADDRESS",
+        help="each sequence a Ray task: 'auto' (this machine's cluster, else a new local one) or a cluster "
+        "address (HOST:6379, ray://HOST:10001); default: one after another in this process",
     )
     return p
 
@@ -161,6 +188,15 @@ def main(argv=None) -> int:
     if args.path is not None and args.seq is not None:
         print("error: give --seq or --path, not both", file=sys.stderr)
         return 2
+    if "," in (args.seq or args.path or "") or args.ray is not None:
+        from .cluster import evaluate_many
+
+        return evaluate_many(args, argv)
+    return run_one(args, argv)
+
+
+def run_one(args, argv=None) -> int:
+    """One sequence (``args.seq`` or ``args.path``, or the default): the exit code, errors on stderr."""
     out = Path(args.out)
     try:
         return _run(args, out, argv)
@@ -185,6 +221,8 @@ def _run(args, out_root: Path, argv=None) -> int:
     from .run import evaluate_sequence
 
     config = fj.FusionConfig()
+    if args.resolution is not None:
+        config = dataclasses.replace(config, width=args.resolution[0], height=args.resolution[1])
     try:
         name, sequence = load_sequence(args, config)
         prior_source = make_prior_source(args.prior, config, args.checkpoint)

@@ -94,7 +94,12 @@ def build_parser() -> argparse.ArgumentParser:
         "of PNG or JPG images or a video (centre-cropped to 4:3, resized to 256x192). Poses from a file, "
         "a COLMAP model, or structure from motion when none are given. No ground truth is used.",
     )
-    r.add_argument("images", help="image folder, video file, or (for --format dvmvs) the DeepVideoMVS folder")
+    r.add_argument(
+        "images",
+        nargs="+",
+        help="image folder, video file, or (for --format dvmvs) the DeepVideoMVS folder; several: one scene "
+        "each, into OUT/<scene name>, a relative --poses / --intrinsics taken from each (e.g. ../traj.txt)",
+    )
     r.add_argument(
         "--poses",
         default=None,
@@ -195,6 +200,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="use only the first N images (video: frames after the stride), before SfM",
     )
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.add_argument(
+        "--ray",
+        default=None,
+        metavar="auto|ADDRESS",
+        help="each scene a Ray task: 'auto' (this machine's cluster, else a new local one) or a cluster "
+        "address (HOST:6379, ray://HOST:10001); default: one after another in this process",
+    )
     return p
 
 
@@ -705,6 +717,16 @@ def main(argv=None) -> int:
     from .data._xla_cache import enable_persistent_cache
 
     enable_persistent_cache()
+    if len(args.images) > 1 or args.ray is not None:
+        from .cluster import reconstruct_folders
+
+        return reconstruct_folders(args)
+    args.images = args.images[0]
+    return reconstruct_one(args)
+
+
+def reconstruct_one(args) -> int:
+    """One scene (``args.images``): the exit code, its errors on stderr."""
     out = out_dir(args)
     try:
         return run_reconstruct(args)
