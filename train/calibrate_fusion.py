@@ -541,6 +541,14 @@ def _load_cache(path: Path):
     )
 
 
+def _current_metadata(path, ckpt) -> dict:
+    """``path``'s metadata when it exists (re-read just before a write), else ``ckpt``'s."""
+    try:
+        return dict(load_checkpoint(path).metadata)
+    except (CheckpointError, OSError):
+        return dict(ckpt.metadata)
+
+
 def fit_warp(args, network, ckpt, sources, config, log, argv=None) -> int:
     """``--warp-only``: keep the checkpoint's fitted calibration and fit its warp weight gamma on
     consecutive keyframe pairs (the previous keyframe fused with its frames, warped into the next)."""
@@ -594,7 +602,9 @@ def fit_warp(args, network, ckpt, sources, config, log, argv=None) -> int:
         Path(args.report).write_text(json.dumps(record, indent=1) + "\n")
     if not args.dry_run:
         stored.update(warp_weight=result["warp_weight"], warp_fit=result)
-        meta = dict(ckpt.metadata, fusion_calibration=stored)
+        # The checkpoint's metadata as it is now (another fit, e.g. train.calibrate_scale, may have
+        # written its own key since this one was loaded): only the warp weight changes.
+        meta = dict(_current_metadata(args.out or args.checkpoint, ckpt), fusion_calibration=stored)
         out = save_checkpoint(args.out or args.checkpoint, jax.tree.map(np.asarray, ckpt.variables), meta)
         result["checkpoint"] = str(out)
     print(json.dumps(result, indent=1))

@@ -363,7 +363,13 @@ def main(argv=None) -> int:
         with atomic_file(args.report) as tmp:
             tmp.write_text(json.dumps(report, indent=1) + "\n")
     if not args.dry_run:
-        meta = dict(ckpt.metadata)
+        # The checkpoint's metadata as it is now (another fit, e.g. train.calibrate_fusion --warp-only, may
+        # have written its own key since this one was loaded): only scale_adaptation changes.
+        target = Path(args.out or args.checkpoint)
+        try:
+            meta = dict(load_checkpoint(target).metadata)
+        except (CheckpointError, OSError):
+            meta = dict(ckpt.metadata)
         meta["scale_adaptation"] = {
             **fitted.to_dict(),
             "fit": {"sources": list(tables), "command": record["command"], "commit": record.get("commit")},
