@@ -32,7 +32,6 @@ import numpy as np
 import fusion_jax as fj
 from fusion_jax.data import Fit, atomic_file, load_dvmvs, read_colmap_model, read_intrinsics, run_sfm
 
-from .cli import machine_record
 from .metrics import depth_metrics
 
 THRESHOLD_M = 0.05
@@ -200,10 +199,9 @@ def main(argv=None) -> int:
             "stderr": proc.stderr.strip(),
             **score(out, args.dvmvs, names),
         }
-    result["command"] = shlex.join(["python", "-m", "eval.colmap_reconstruction", *(argv or sys.argv[1:])])
-    result["machine"] = machine_record()
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
-    result["commit"] = commit
+    from .provenance import command_line, provenance
+
+    result.update(provenance(command_line("eval.colmap_reconstruction", argv)))
     with atomic_file(args.json) as tmp:
         tmp.write_text(json.dumps(result, indent=1) + "\n")
     print(json.dumps(result, indent=2))
