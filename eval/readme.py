@@ -291,6 +291,21 @@ def scale_section(c: dict) -> list[str]:
                 f"{v['keyframe_std']:.3g}) | {r['rms_log_error']:.3f} | {r['rms_log_error_unadapted']:.3f} | "
                 f"{r['mean_log_error']:+.3f} | {r['correlation']:.2f} | {r['log_predictive']:.3f} |"
             )
+    if c.get("prior_scores"):
+        lines += [
+            "",
+            "The prior alone (the calibrated prior of the network's distribution) at the network's scale and "
+            "at each keyframe's estimated scale, scored at the sampled rays with GT: L1-rel of its expected "
+            "depth and the NLL of the GT bin:",
+            "",
+            "| source | L1-rel unadapted | L1-rel adapted | NLL unadapted | NLL adapted |",
+            "|---|---|---|---|---|",
+        ]
+        for name, v in c["prior_scores"].items():
+            u, a = v["unadapted"], v["adapted"]
+            lines.append(
+                f"| {name} | {u['l1_rel']:.3f} | {a['l1_rel']:.3f} | {u['nll']:.3f} | {a['nll']:.3f} |"
+            )
     return [*lines, ""]
 
 
