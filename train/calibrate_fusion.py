@@ -366,6 +366,22 @@ def trained_on(folder, metadata: dict) -> bool:
     return _training_record(folder, metadata) is not None
 
 
+def load_inputs(args):
+    """(checkpoint, its network, the config, the calibration sources) of a calibration command's
+    ``checkpoint``, ``--unseen-network``, ``--hololens`` and ``--sevenscenes`` arguments; raises
+    CheckpointError, DataError or OSError."""
+    ckpt = load_checkpoint(args.checkpoint)
+    network = PriorNetwork(ckpt)
+    config = fj.FusionConfig()
+    network.check_config(config)
+    unseen = []
+    for path in args.unseen_network:
+        other = PriorNetwork(load_checkpoint(path))
+        other.check_config(config)
+        unseen.append((Path(path).name, other))
+    return ckpt, network, config, load_sources(args, config, network, unseen)
+
+
 def load_sources(args, config, network: PriorNetwork, unseen: list[tuple[str, PriorNetwork]] = ()):
     """(name, frames, network) of each calibration sequence (never TUM): the frames ``network`` did not
     train on, and for each of the ``unseen`` (label, network) pairs every frame of the sequences that
@@ -649,16 +665,7 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     try:
-        ckpt = load_checkpoint(args.checkpoint)
-        network = PriorNetwork(ckpt)
-        config = fj.FusionConfig()
-        network.check_config(config)
-        unseen = []
-        for path in args.unseen_network:
-            other = PriorNetwork(load_checkpoint(path))
-            other.check_config(config)
-            unseen.append((Path(path).name, other))
-        sources = load_sources(args, config, network, unseen)
+        ckpt, network, config, sources = load_inputs(args)
     except (CheckpointError, DataError, OSError) as e:
         print(f"python -m train.calibrate_fusion: error: {e}", file=sys.stderr)
         return 2

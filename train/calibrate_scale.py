@@ -46,7 +46,7 @@ import fusion_jax as fj
 from fusion_jax.data import DataError, atomic_file
 from fusion_jax.network import CheckpointError, PriorNetwork, load_checkpoint, save_checkpoint
 
-from .calibrate_fusion import load_sources
+from .calibrate_fusion import load_inputs
 
 GRID = np.linspace(-np.log(4.0), np.log(4.0), 161)
 ETAS = np.geomspace(1.0, 3000.0, 22)
@@ -251,16 +251,7 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     try:
-        ckpt = load_checkpoint(args.checkpoint)
-        network = PriorNetwork(ckpt)
-        config = fj.FusionConfig()
-        network.check_config(config)
-        unseen = []
-        for path in args.unseen_network:
-            other = PriorNetwork(load_checkpoint(path))
-            other.check_config(config)
-            unseen.append((Path(path).name, other))
-        sources = load_sources(args, config, network, unseen)
+        ckpt, network, config, sources = load_inputs(args)
     except (CheckpointError, DataError, OSError) as e:
         print(f"python -m train.calibrate_scale: error: {e}", file=sys.stderr)
         return 2
