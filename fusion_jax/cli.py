@@ -462,7 +462,7 @@ def _views(args, fmt: str, posed):
     return mode, plans
 
 
-def pose_unit_scale(posed, prior, frames: int = 10) -> float | None:
+def pose_unit_scale(posed, prior, config: FusionConfig, frames: int = 10) -> float | None:
     """Pose units per metre of the network's depth, from a model's sparse 3D points (COLMAP or SfM
     input): the median over up to ``frames`` frames of (median camera-frame depth of the points the frame
     observes) / (median expected depth of the network's prior for it). None without points.
@@ -485,18 +485,8 @@ def pose_unit_scale(posed, prior, frames: int = 10) -> float | None:
         z = z[z > 0]
         if len(z) < 10:
             continue
-        k = posed.frame_intrinsics[i]
-        p = prior(np.asarray(posed.images[i], np.float32), k)
-        net = float(
-            np.median(
-                np.asarray(
-                    expected_depth(
-                        p.probabilities,
-                        FusionConfig(width=p.probabilities.shape[1], height=p.probabilities.shape[0]),
-                    )
-                )
-            )
-        )
+        p = prior(np.asarray(posed.images[i], np.float32), posed.frame_intrinsics[i])
+        net = float(np.median(np.asarray(expected_depth(p.probabilities, config))))
         ratios.append(float(np.median(z)) / net)
     return float(np.median(ratios)) if ratios else None
 
@@ -553,7 +543,7 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
     views, plans = _views(args, fmt, posed)
     # A model with sparse points (COLMAP, SfM) is mapped in the network's units, and written back in its
     # own: its poses are divided by the pose units per metre its points give (pose_unit_scale).
-    unit = (pose_unit_scale(posed, model.prior) if args.prior == "network" else None) or 1.0
+    unit = (pose_unit_scale(posed, model.prior, config) if args.prior == "network" else None) or 1.0
     original = posed
     if unit != 1.0:
         poses = np.array(posed.poses, np.float64)

@@ -444,5 +444,7 @@ def test_pose_unit_scale_from_sparse_points():
             return len(self.poses)
 
     posed = Posed(poses, np.zeros((3, 12, 16, 3), np.float32), [k] * 3, [np.arange(50)] * 3, points)
-    assert pose_unit_scale(posed, lambda image, intrinsics: prior) == pytest.approx(20.0 / seen, rel=1e-3)
-    assert pose_unit_scale(dc.replace(posed, point_ids=None), lambda image, intrinsics: prior) is None
+    assert pose_unit_scale(posed, lambda image, intrinsics: prior, config) == pytest.approx(
+        20.0 / seen, rel=1e-3
+    )
+    assert pose_unit_scale(dc.replace(posed, point_ids=None), lambda image, intrinsics: prior, config) is None

@@ -557,7 +557,7 @@ def _load_cache(path: Path):
     )
 
 
-def _current_metadata(path, ckpt) -> dict:
+def current_metadata(path, ckpt) -> dict:
     """``path``'s metadata when it exists (re-read just before a write), else ``ckpt``'s."""
     try:
         return dict(load_checkpoint(path).metadata)
@@ -620,7 +620,7 @@ def fit_warp(args, network, ckpt, sources, config, log, argv=None) -> int:
         stored.update(warp_weight=result["warp_weight"], warp_fit=result)
         # The checkpoint's metadata as it is now (another fit, e.g. train.calibrate_scale, may have
         # written its own key since this one was loaded): only the warp weight changes.
-        meta = dict(_current_metadata(args.out or args.checkpoint, ckpt), fusion_calibration=stored)
+        meta = dict(current_metadata(args.out or args.checkpoint, ckpt), fusion_calibration=stored)
         out = save_checkpoint(args.out or args.checkpoint, jax.tree.map(np.asarray, ckpt.variables), meta)
         result["checkpoint"] = str(out)
     print(json.dumps(result, indent=1))

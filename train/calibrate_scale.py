@@ -44,9 +44,9 @@ import numpy as np
 
 import fusion_jax as fj
 from fusion_jax.data import DataError, atomic_file
-from fusion_jax.network import CheckpointError, PriorNetwork, load_checkpoint, save_checkpoint
+from fusion_jax.network import CheckpointError, PriorNetwork, save_checkpoint
 
-from .calibrate_fusion import load_inputs
+from .calibrate_fusion import current_metadata, load_inputs
 
 GRID = np.linspace(-np.log(4.0), np.log(4.0), 161)
 ETAS = np.geomspace(1.0, 3000.0, 22)
@@ -356,11 +356,7 @@ def main(argv=None) -> int:
     if not args.dry_run:
         # The checkpoint's metadata as it is now (another fit, e.g. train.calibrate_fusion --warp-only, may
         # have written its own key since this one was loaded): only scale_adaptation changes.
-        target = Path(args.out or args.checkpoint)
-        try:
-            meta = dict(load_checkpoint(target).metadata)
-        except (CheckpointError, OSError):
-            meta = dict(ckpt.metadata)
+        meta = current_metadata(args.out or args.checkpoint, ckpt)
         meta["scale_adaptation"] = {
             **fitted.to_dict(),
             "fit": {"sources": list(tables), "command": record["command"], "commit": record.get("commit")},
