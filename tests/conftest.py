@@ -23,7 +23,7 @@ SHARED_DATA = Path(
 #   float rounding, not what a program computes. The end-to-end CLI runs (`user_env()`) keep the
 #   default compiler, as users run it.
 # A variable already set by whoever runs pytest wins.
-_SUITE_ENV = {"JAX_DISABLE_MOST_OPTIMIZATIONS": "1", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.3"}
+_SUITE_ENV = {"JAX_DISABLE_MOST_OPTIMIZATIONS": "1", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
 
 
 def pytest_configure(config):
@@ -46,6 +46,13 @@ def pytest_configure(config):
     jax.config.update(
         "jax_disable_most_optimizations", os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] not in ("", "0")
     )
+
+
+def pytest_collection_modifyitems(config, items):
+    """The tests marked slow first (a stable sort: the rest keep their order). xdist hands tests out in
+    this order as workers free up, so the longest start at once instead of leaving one worker running
+    them alone at the end of the run."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 def pytest_unconfigure(config):

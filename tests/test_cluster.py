@@ -1,5 +1,5 @@
 """Many sequences / scenes in one command (fusion_jax/cluster.py): `python -m eval --path A,B,C` one after
-another and as tasks on a real local Ray cluster (2 CPUs), `fusion-jax reconstruct A B C`; a failing
+another and as tasks on a real local Ray cluster, `fusion-jax reconstruct A B C`; a failing
 input is reported by name and the others' results stay."""
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ def _error_lines(err: str) -> list[str]:
 
 # ray.init starts the cluster's processes with fork + exec from this (JAX-threaded) process.
 @pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")
+@pytest.mark.slow
 def test_eval_sequences_on_ray_equal_the_sequential_run(sequences, tmp_path, capsys):
     ray = pytest.importorskip("ray", reason="the [cluster] extra (Ray) is not installed")
     a, b = sequences
@@ -52,9 +53,11 @@ def test_eval_sequences_on_ray_equal_the_sequential_run(sequences, tmp_path, cap
     assert f"error: {missing}: sequence folder {missing} does not exist" in _error_lines(err)
     assert f"error: 1 of 3 sequences failed: {missing}; the others' results are kept" in err
 
-    ray.init(num_cpus=2, include_dashboard=False)
+    # One CPU: the two tasks run one after the other in one worker process, which compiles the eval's
+    # programs once (a 2-CPU cluster starts two workers that each compile all of them: 2-3x the time).
+    ray.init(num_cpus=1, include_dashboard=False)
     try:
-        assert ray.cluster_resources()["CPU"] == 2
+        assert ray.cluster_resources()["CPU"] == 1
         code = eval_main(["--path", paths, "--out", str(tmp_path / "ray"), *common, "--ray", "auto"])
         assert ray.is_initialized()  # the caller's cluster: left running for the caller
     finally:

@@ -59,6 +59,7 @@ def retime_like_a_complete_tum_sequence(seq: Path) -> None:
     (seq / "depth.txt").write_text("\n".join(" ".join(d) for d in depth) + "\n")
 
 
+@pytest.mark.slow
 def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
     import shutil
 
@@ -141,6 +142,7 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
     assert "- L1-rel: Fused" in block and "- NLL: Fused" in block
 
 
+@pytest.mark.slow
 def test_eval_cli_ctrl_c_leaves_results_unchanged(tiny_sequence, tmp_path):
     import signal
     import time

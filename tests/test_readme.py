@@ -5,8 +5,10 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import pytest
 
 
+@pytest.mark.slow
 def test_readme_library_example_runs():
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     section = text.split("## Library example", 1)[1]

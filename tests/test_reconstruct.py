@@ -120,6 +120,7 @@ def test_library_reconstruct_and_point_cloud_on_a_plane():
         assert str(e.value).startswith("poses: got shape (5, 4, 4), need (6, 4, 4)"), e.value
 
 
+@pytest.mark.slow
 def test_shipped_network_at_small_size():
     images, poses = rendered()
     fit = Fit.centre_crop(*SOURCE, SMALL.width, SMALL.height)

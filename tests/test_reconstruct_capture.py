@@ -19,6 +19,9 @@ from fusion_jax.data import read_colmap_model
 from fusion_jax.data._mesh import read_mesh_ply
 from fusion_jax.data._viewer import read_recording
 
+# One worker for the module: its SfM fixtures (20-30 s each) run once, not once per xdist worker.
+pytestmark = pytest.mark.xdist_group("capture")
+
 SMALL = fj.FusionConfig(width=64, height=48)
 FAST = ["--prior", "uniform", "--resolution", "64x48", "--no-progress"]
 

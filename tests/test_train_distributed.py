@@ -70,6 +70,7 @@ def _two_processes(tmp_path: Path, *extra: str) -> list[str]:
     return _finish(procs)
 
 
+@pytest.mark.slow
 def test_two_processes_train_and_resume_like_one(tmp_path):
     # One process: 2 steps of the global batch of 2. Two processes (one example each): stopped after
     # step 1 (as if killed), then resumed from their orbax checkpoint to step 2.

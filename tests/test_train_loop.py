@@ -50,6 +50,7 @@ def _leaves(state):
     return [np.asarray(x) for x in jax.tree.leaves(jax.device_get(state))]
 
 
+@pytest.mark.slow
 def test_resume_matches_uninterrupted_run_and_export(setup, tmp_path):
     trainer, sources = setup
     trainer.reset()
@@ -135,6 +136,7 @@ SHARDING_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_data_parallel_loss_equals_single_device(tmp_path):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "tests"), env.get("PYTHONPATH", "")])
@@ -226,6 +228,7 @@ def test_cli_init_from_checks_architecture(setup, capsys, tmp_path):
     )
 
 
+@pytest.mark.slow
 def test_cli_ctrl_c_saves_a_checkpoint_and_says_how_to_resume(tmp_path):
     import signal
     import time

@@ -14,6 +14,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_validation_uninstrumented(request):
     if not request.config.getoption("--jaxtyping-packages", default=None):
         pytest.skip("this run is itself uninstrumented: test_core_validation.py ran as it is")
