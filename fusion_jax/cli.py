@@ -50,6 +50,11 @@ from .data._video import is_video, video_frames
 
 # std / depth: relative, so the same default holds for a model in metres or in COLMAP's arbitrary units.
 DEFAULT_MAX_STD = 0.1
+# The mesh's default: a voxel's fused std / depth <= this x --max-std. The TSDF averages the keyframes
+# (inverse-variance weights), so it can keep what one pixel's std would drop from the cloud; the factor 2
+# was chosen on the HoloLens record (results/reconstruction_colmap.json, eval.colmap_reconstruction: mesh
+# F-score at 5 cm 0.075 / 0.132 / 0.119 for fused std / depth <= 0.1 / 0.2 / 0.3), not on TUM.
+MESH_STD_FACTOR = 2.0
 FEW_POINTS = 0.01  # a cloud with fewer than this fraction of the keyframe pixels gets a warning
 GENERIC_FOLDERS = {"images", "image", "rgb", "color", "colour", "frames", "input", "imgs", "undistorted"}
 VIEWS = ("auto", "sequence", "covisible")
@@ -74,6 +79,16 @@ def _positive(kind):
         return value
 
     return parse
+
+
+def _confidence(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a confidence in (0, 1), got {text!r}")
+    return value
 
 
 class _Parser(argparse.ArgumentParser):
@@ -173,14 +188,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--voxel-size",
         type=_positive(float),
         default=None,
-        help="mesh voxel, the poses' units (default: median depth / 128, 2 cm at 2.5 m)",
+        help="mesh voxel, the poses' units (default: median keyframe depth / 128, 2 cm at 2.5 m)",
     )
     r.add_argument(
         "--mesh-min-confidence",
-        type=_positive(float),
+        type=_confidence,
         default=None,
-        help="mesh: integrate pixels with confidence 1 / (1 + std / depth) >= this (default: the "
-        "cloud's, 1 / (1 + --max-std))",
+        help="mesh: surface where the fused confidence 1 / (1 + std / depth) of the inverse-variance "
+        f"weighted TSDF is >= this, in (0, 1) (default 1 / (1 + {MESH_STD_FACTOR:g} x --max-std))",
     )
     r.add_argument("--no-viewer", action="store_true", help="no recording.rrd (rerun 3D view)")
     r.add_argument("--prior", default="network", choices=("network", "uniform"), help="keyframe prior")
@@ -569,24 +584,26 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
     mesh = None
     mesh_record = None
     if not args.no_mesh:
-        from .data._mesh import tsdf_mesh
+        from .data._mesh import inverse_variance_weights, tsdf_mesh, weight_threshold
 
-        min_conf = args.mesh_min_confidence or 1.0 / (1.0 + args.max_std)
-        masks = [
-            keep_mask(kf, result.config, float("inf")) & (kf.confidence() >= min_conf)
+        min_conf = args.mesh_min_confidence or 1.0 / (1.0 + MESH_STD_FACTOR * args.max_std)
+        # Every pixel inside the depth range, weighted by its inverse relative variance: the confident
+        # ones dominate where keyframes overlap, and the surface is kept where the fused confidence is
+        # >= min_conf (fusion_jax.data._mesh).
+        weights = [
+            inverse_variance_weights(kf.depth, kf.std, keep_mask(kf, result.config, float("inf")))
             for kf in result.keyframes
         ]
-        if not any(m.any() for m in masks):
-            _warn(
-                f"no keyframe pixel has confidence >= {min_conf:.3g}: no mesh (lower --mesh-min-confidence)"
-            )
+        if not any((w > 0).any() for w in weights):
+            _warn("no keyframe pixel lies inside the depth range: no mesh")
         else:
             vertices, triangles, colours, voxel = tsdf_mesh(
                 [kf.depth for kf in result.keyframes],
                 [posed.images[kf.index] for kf in result.keyframes],
-                masks,
+                weights,
                 [posed.poses[kf.index] for kf in result.keyframes],
                 [ks[kf.index] for kf in result.keyframes],
+                min_weight=weight_threshold(min_conf),
                 voxel_size=None if args.voxel_size is None else args.voxel_size / unit,  # mapped units
                 max_depth=result.config.max_depth,
             )

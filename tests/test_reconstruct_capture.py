@@ -182,3 +182,116 @@ def test_views_pick_covisible_frames_not_neighbours():
     assert len(plans) == 2
     for plan in plans:
         assert len(plan.references) == 2 and all(r % 2 == plan.keyframe % 2 for r in plan.references)
+
+
+def _plane_depth(z: float, h: int = 48, w: int = 64) -> np.ndarray:
+    return np.full((h, w), z)
+
+
+def test_mesh_weights_pull_the_surface_to_the_confident_keyframe():
+    """Two keyframes at one pose see a fronto-parallel plane 4 cm apart (inside the truncation band):
+    with inverse-variance weights 9 : 1 the surface is their weighted mean (2.004), not the plain mean
+    (2.02) Open3D's own integration gives; only the confident half of a third map, and nothing of a
+    map below the threshold, becomes surface."""
+    from fusion_jax.data._mesh import inverse_variance_weights, tsdf_mesh, weight_threshold
+
+    k = fj.Intrinsics(50.0, 50.0, 31.5, 23.5)
+    pose = np.eye(4)
+    grey = np.full((48, 64, 3), 0.5)
+    near, far = _plane_depth(2.0), _plane_depth(2.04)
+    weights = [np.full(near.shape, 9.0), np.full(far.shape, 1.0)]
+    v, tri, _, voxel = tsdf_mesh(
+        [near, far],
+        [grey, grey],
+        weights,
+        [pose, pose],
+        [k, k],
+        min_weight=0.5,
+        voxel_size=0.01,
+        max_depth=10.0,
+    )
+    assert voxel == 0.01 and len(tri) > 100
+    centre = np.abs(v[:, :2]).max(axis=1) < 0.5  # away from the frustum's edges
+    assert abs(np.median(v[centre, 2]) - 2.004) < 0.002, np.median(v[centre, 2])
+
+    # std / depth 0.1 on the left half (confidence 1 / 1.1), 0.5 on the right (1 / 1.5).
+    std = np.where(np.arange(64)[None, :] < 32, 0.2, 1.0) * np.ones((48, 1))
+    w = inverse_variance_weights(near, std, np.ones(near.shape, bool))
+    assert w[0, 0] == pytest.approx(100.0) and w[0, -1] == pytest.approx(4.0)
+    assert weight_threshold(1 / 1.2) == pytest.approx(25.0)  # fused std / depth <= 0.2
+    v, tri, _, _ = tsdf_mesh(
+        [near],
+        [grey],
+        [w],
+        [pose],
+        [k],
+        min_weight=weight_threshold(1 / 1.2),
+        voxel_size=0.01,
+        max_depth=10.0,
+    )
+    assert len(tri) > 100 and v[:, 0].max() < 0.05  # x < 0: the left half of the image only
+    v, tri, _, _ = tsdf_mesh(
+        [near],
+        [grey],
+        [np.full(near.shape, 4.0)],
+        [pose],
+        [k],
+        min_weight=25.0,
+        voxel_size=0.01,
+        max_depth=10.0,
+    )
+    assert len(tri) == 0
+
+
+def test_mesh_confidence_outside_0_1_is_one_line(hololens_photos, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:  # argparse's error, one line
+        run([str(hololens_photos), "--mesh-min-confidence", "1.5", "--out", str(tmp_path / "o")], capsys)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and len(err.strip().splitlines()) == 1 and "(0, 1)" in err, err
+
+
+def _camera_path(n: int, rng) -> np.ndarray:
+    """Cameras along a nearly straight 30 cm path (x), looking along z with small turns: a HoloLens
+    walk-by, whose centres barely constrain a rotation about x."""
+    poses = np.stack(
+        [
+            look_pose((0.3 * i / n, 0.002 * rng.normal(), 0.0), (2.0 * rng.normal(), 10.0 * i / n, 0.0))
+            for i in range(n)
+        ]
+    )
+    return poses
+
+
+def test_pose_alignment_uses_orientations_not_only_centres():
+    """A similarity (scale 0.08, rotation with 20 degrees about the path's axis) of a nearly straight
+    camera path with 5 mm centre noise: align_poses recovers the rotation within 0.5 degrees; a fit of
+    the centres alone (the earlier record's) is degrees off."""
+    from scipy.spatial.transform import Rotation
+
+    from eval.colmap_reconstruction import align_poses, rotation_errors_deg, umeyama
+
+    rng = np.random.default_rng(3)
+    gt = _camera_path(40, rng)
+    r = Rotation.from_euler("xyz", [20.0, 5.0, -10.0], degrees=True).as_matrix()
+    s, t = 0.08, np.array([0.5, -1.0, 2.0])
+    sfm = gt.copy()  # gt = s R sfm + t: sfm = R^T (gt - t) / s
+    sfm[:, :3, :3] = np.einsum("ji,njk->nik", r, gt[:, :3, :3])
+    sfm[:, :3, 3] = (gt[:, :3, 3] - t) @ r / s
+    sfm[:, :3, 3] += rng.normal(scale=0.005 / s, size=(40, 3))  # 5 mm of SfM noise
+    for i in range(40):  # 0.3 degrees of orientation noise
+        sfm[i, :3, :3] = sfm[i, :3, :3] @ Rotation.from_rotvec(rng.normal(scale=0.005, size=3)).as_matrix()
+    s_hat, r_hat, _ = align_poses(sfm, gt)
+    assert s_hat == pytest.approx(s, rel=0.05)
+    assert np.median(rotation_errors_deg(r_hat, sfm, gt)) < 0.5
+    _, r_c, _ = umeyama(sfm[:, :3, 3], gt[:, :3, 3])
+    assert np.median(rotation_errors_deg(r_c, sfm, gt)) > 2.0
+
+
+def test_observed_region_is_where_the_ground_truth_has_depth():
+    from eval.colmap_reconstruction import observed
+
+    k = fj.Intrinsics(50.0, 50.0, 31.5, 23.5)
+    valid = np.zeros((48, 64), bool)
+    valid[:, :32] = True  # GT depth on the left half only
+    pts = np.array([[-0.5, 0.0, 2.0], [0.5, 0.0, 2.0], [-0.5, 0.0, -2.0], [-5.0, 0.0, 2.0]])
+    assert observed(pts, [valid], [np.eye(4)], [k]).tolist() == [True, False, False, False]

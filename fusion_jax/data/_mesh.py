@@ -1,13 +1,20 @@
-"""A triangle mesh of the keyframe depth maps: Open3D's TSDF integration (``t.geometry.VoxelBlockGrid``;
-the legacy ``ScalableTSDFVolume`` of the open3d-cpu 0.20 wheel extracts no surface here).
+"""A triangle mesh of the keyframe depth maps: a TSDF in Open3D's ``t.geometry.VoxelBlockGrid`` (the
+legacy ``ScalableTSDFVolume`` of the open3d-cpu 0.20 wheel extracts no surface here), integrated with a
+weight per pixel, then Open3D's marching cubes.
 
-Each keyframe's depth map, with the pixels below the confidence threshold removed (confidence =
-1 / (1 + std / depth), see ``fusion_jax._reconstruct``), is integrated into one truncated signed
-distance volume with its keyframe colour; marching cubes then gives the coloured mesh. Open3D's
-integration weighs every integrated pixel 1: the confidence enters as the threshold, not as a weight.
+Open3D's own ``VoxelBlockGrid.integrate`` gives every pixel weight 1, so there the confidence could only
+be a threshold (an earlier version integrated only the pixels with std / depth <= --max-std: about 5-9 %
+of the HoloLens keyframe pixels, a mesh of scattered patches). Here the blocks are activated by Open3D
+(``compute_unique_block_coordinates``) and each voxel's running average is updated in NumPy, as Open3D's
+"customized integration" does, with the pixel's weight: the inverse relative variance
+``(depth / std)^2`` (``inverse_variance_weights``). The TSDF is then the inverse-variance weighted mean of
+the keyframes' signed distances, and a voxel's accumulated weight W is the inverse relative variance of
+that mean, so the surface is extracted where the fused relative std ``1 / sqrt(W)`` is small enough:
+``weight_threshold(min_confidence)``, with confidence = 1 / (1 + std / depth) as for a pixel. (The
+keyframes share frames, so their errors are not independent and W overstates the fused certainty.)
 
-The voxel size defaults to the scene's scale, ``median kept depth / VOXELS_PER_DEPTH`` (2 cm at 2.5 m),
-so a model in arbitrary units (COLMAP) gets a mesh of the same resolution as one in metres; the
+The voxel size defaults to the scene's scale, ``median integrated depth / VOXELS_PER_DEPTH`` (2 cm at
+2.5 m), so a model in arbitrary units (COLMAP) gets a mesh of the same resolution as one in metres; the
 truncation distance is ``TRUNCATION_VOXELS`` voxels.
 """
 
@@ -24,7 +31,9 @@ from ._frame import DataError
 
 VOXELS_PER_DEPTH = 128
 TRUNCATION_VOXELS = 4
+BLOCK_RESOLUTION = 16
 BLOCK_COUNT = 40000  # hash-map capacity in 16^3-voxel blocks (Open3D grows it when needed)
+BLOCKS_PER_PASS = 1024  # voxels projected at once: 1024 blocks x 4096 voxels (bounded memory)
 
 
 def _open3d():
@@ -46,59 +55,82 @@ def _open3d():
     return o3d
 
 
-def default_voxel_size(depths: Sequence[np.ndarray], masks: Sequence[np.ndarray]) -> float:
-    kept = np.concatenate([d[m] for d, m in zip(depths, masks, strict=True)]) if depths else np.zeros(0)
-    if kept.size == 0:
-        raise DataError("no keyframe pixel passes the mesh's confidence threshold: no mesh")
+def inverse_variance_weights(depth: np.ndarray, std: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(depth / std)^2 where ``mask`` (and std > 0), else 0: a pixel's inverse relative variance."""
+    ok = mask & (std > 0) & (depth > 0) & np.isfinite(depth) & np.isfinite(std)
+    return np.where(ok, (depth / np.where(ok, std, 1.0)) ** 2, 0.0)
+
+
+def weight_threshold(min_confidence: float) -> float:
+    """The accumulated inverse relative variance W at which a voxel's fused confidence
+    1 / (1 + 1 / sqrt(W)) reaches ``min_confidence`` (in (0, 1))."""
+    if not 0.0 < min_confidence < 1.0:
+        raise DataError(f"the mesh's minimum confidence must be in (0, 1), got {min_confidence}")
+    return (min_confidence / (1.0 - min_confidence)) ** 2
+
+
+def default_voxel_size(depths: Sequence[np.ndarray], weights: Sequence[np.ndarray]) -> float:
+    kept = np.concatenate([d[w > 0] for d, w in zip(depths, weights, strict=True)]) if depths else []
+    if len(kept) == 0:
+        raise DataError("no keyframe pixel has a positive mesh weight: no mesh")
     return float(np.median(kept)) / VOXELS_PER_DEPTH
 
 
 def tsdf_mesh(
     depths: Sequence[np.ndarray],
     colours: Sequence[np.ndarray],
-    masks: Sequence[np.ndarray],
+    weights: Sequence[np.ndarray],
     poses: Sequence[np.ndarray],
     intrinsics: Sequence[Intrinsics],
     *,
+    min_weight: float,
     voxel_size: float | None = None,
     max_depth: float,
 ):
     """(vertices (V, 3) float64, triangles (T, 3) int32, vertex colours (V, 3) float64 in [0, 1], voxel size)
-    of the keyframes' depth maps (metres or model units), each with its mask of pixels to integrate,
-    camera-to-world pose and intrinsics."""
+    of the keyframes' depth maps (metres or model units), each with its per-pixel weights (0: not
+    integrated; a boolean mask is weight 1), camera-to-world pose and intrinsics; the surface where the
+    voxels' accumulated weight is >= ``min_weight``."""
     o3d = _open3d()
     o3c = o3d.core
-    voxel = default_voxel_size(depths, masks) if voxel_size is None else float(voxel_size)
+    weights = [np.asarray(w, np.float64) for w in weights]
+    voxel = default_voxel_size(depths, weights) if voxel_size is None else float(voxel_size)
     if not voxel > 0:
         raise DataError(f"--voxel-size must be positive, got {voxel}")
-    device = o3c.Device("CPU:0")
+    if not min_weight > 0:
+        raise DataError(f"the mesh's weight threshold must be positive, got {min_weight}")
     grid = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight", "color"),
         attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
         attr_channels=((1), (1), (3)),
         voxel_size=voxel,
-        block_resolution=16,
+        block_resolution=BLOCK_RESOLUTION,
         block_count=BLOCK_COUNT,
-        device=device,
+        device=o3c.Device("CPU:0"),
     )
-    for depth, colour, mask, pose, k in zip(depths, colours, masks, poses, intrinsics, strict=True):
-        if not mask.any():  # Open3D refuses an integration that touches no block
+    trunc = TRUNCATION_VOXELS * voxel
+    for depth, colour, weight, pose, k in zip(depths, colours, weights, poses, intrinsics, strict=True):
+        keep = (weight > 0) & np.isfinite(depth) & (depth > 0) & (depth <= max_depth)
+        if not keep.any():  # Open3D refuses an activation that touches no block
             continue
-        d = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(np.where(mask, depth, 0.0), np.float32)))
-        c = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(colour, np.float32)))
-        km = o3c.Tensor(np.asarray(k.matrix(), np.float64))
-        extrinsic = o3c.Tensor(np.linalg.inv(np.asarray(pose, np.float64)))  # world -> camera
+        d = np.ascontiguousarray(np.where(keep, depth, 0.0), np.float32)
+        km = np.asarray(k.matrix(), np.float64)
+        extrinsic = np.linalg.inv(np.asarray(pose, np.float64))  # world -> camera
         try:
             blocks = grid.compute_unique_block_coordinates(
-                d, km, extrinsic, 1.0, float(max_depth), float(TRUNCATION_VOXELS)
+                o3d.t.geometry.Image(o3c.Tensor(d)),
+                o3c.Tensor(km),
+                o3c.Tensor(extrinsic),
+                1.0,
+                float(max_depth),
+                float(TRUNCATION_VOXELS),
             )
         except RuntimeError as e:  # Open3D samples the depth map sparsely: a few kept pixels touch nothing
             if "No block is touched" not in str(e):
                 raise
             continue
-        grid.integrate(blocks, d, c, km, km, extrinsic, 1.0, float(max_depth), float(TRUNCATION_VOXELS))
-    # A voxel counts once one keyframe observed it (each integration adds weight 1).
-    mesh = grid.extract_triangle_mesh(weight_threshold=0.5)
+        _integrate(grid, blocks, d, np.where(keep, weight, 0.0), colour, km, extrinsic, trunc)
+    mesh = grid.extract_triangle_mesh(weight_threshold=float(min_weight))
     if mesh.vertex.positions.shape[0] == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int32), np.zeros((0, 3)), voxel
     return (
@@ -107,6 +139,42 @@ def tsdf_mesh(
         np.clip(mesh.vertex.colors.numpy().astype(np.float64), 0.0, 1.0),
         voxel,
     )
+
+
+def _integrate(grid, blocks, depth, weight, colour, km, extrinsic, trunc) -> None:
+    """One keyframe into the grid: each voxel of the touched blocks projected to its nearest pixel (pixel
+    centres at integer coordinates, as ``Intrinsics``; Open3D's kernel truncates, half a pixel off), the
+    projective signed distance truncated to [-trunc, trunc] (voxels further behind the surface untouched,
+    as Open3D), and tsdf, colour <- weighted running means, weight += the pixel's weight."""
+    hashmap = grid.hashmap()
+    hashmap.activate(blocks)
+    buf, _ = hashmap.find(blocks)
+    # Open3D's CPU tensors share memory with these arrays: the updates below write the grid.
+    tsdf = grid.attribute("tsdf").numpy().reshape(-1)
+    acc = grid.attribute("weight").numpy().reshape(-1)
+    col = grid.attribute("color").numpy().reshape(-1, 3)
+    h, w = depth.shape
+    for start in range(0, buf.shape[0], BLOCKS_PER_PASS):
+        coords, index = grid.voxel_coordinates_and_flattened_indices(buf[start : start + BLOCKS_PER_PASS])
+        xyz = coords.numpy().astype(np.float64) @ extrinsic[:3, :3].T + extrinsic[:3, 3]
+        z = xyz[:, 2]
+        front = z > 0
+        zs = np.where(front, z, 1.0)
+        u = np.rint(km[0, 0] * xyz[:, 0] / zs + km[0, 2])
+        v = np.rint(km[1, 1] * xyz[:, 1] / zs + km[1, 2])
+        inside = front & (u >= 0) & (v >= 0) & (u < w) & (v < h)
+        i = np.nonzero(inside)[0]
+        ui, vi = u[i].astype(np.int64), v[i].astype(np.int64)
+        sdf = depth[vi, ui] - z[i]
+        wi = weight[vi, ui]
+        use = (wi > 0) & (sdf >= -trunc)
+        i, sdf, wi, ui, vi = i[use], sdf[use], wi[use], ui[use], vi[use]
+        j = index.numpy()[i]
+        w0 = acc[j].astype(np.float64)
+        w1 = w0 + wi
+        tsdf[j] = (w0 * tsdf[j] + wi * np.minimum(sdf, trunc) / trunc) / w1
+        col[j] = (w0[:, None] * col[j] + wi[:, None] * colour[vi, ui]) / w1[:, None]
+        acc[j] = w1
 
 
 def write_mesh_ply(path: str | Path, vertices, triangles, colours) -> None:
