@@ -17,12 +17,14 @@ the mesh's samples within 5 cm of the GT mesh's, recall the reverse.
 - Alignment: the similarity SfM -> GT world of the poses of every frame the command used (``align_poses``):
   the rotation from the camera orientations, then scale and translation from the centres. A fit of the
   centres alone (Umeyama, the earlier record) leaves the rotation about the trajectory's long axis
-  unconstrained: 50 frames move along a nearly straight 30 cm path, and its 3 degrees (COLMAP model) to
-  13 degrees (pose-free) of rotation error moved the surface 15 cm or more at 2.7 m.
+  unconstrained: the 50 frames move along a short, nearly straight path, and the centre-only fit's
+  median camera rotation error (the record's ``centre_only``: 3.4 degrees COLMAP model, 3.6 pose-free,
+  against 1.0 and 0.8 here) moves a surface 2.5 m away by 15 cm, three times the threshold.
 - Region: as the ScanNet-style 3D protocols, only predicted samples the ground truth observed count for
   precision: those that project onto a pixel with GT depth in at least one keyframe (the HoloLens depth
-  sensor covers 50-80 % of the colour image). No occlusion test: a surface behind the GT one still counts
-  as an error. ``precision_all`` is the uncounted figure.
+  sensor leaves part of the colour image without depth; ``observed_fraction`` is the share of the mesh's
+  samples kept). No occlusion test: a surface behind the GT one still counts as an error.
+  ``precision_all`` is the precision over all samples.
 - Ceiling: ``gt_depth_on_these_poses`` is the same score for the GT depth (in model units, d_gt / s)
   meshed on the command's poses: what a perfect depth map would get with the SfM poses' errors.
 - ``by_fused_max_std``: the mesh rebuilt from the command's depth and std maps with the surface where the

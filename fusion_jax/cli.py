@@ -51,9 +51,10 @@ from .data._video import is_video, video_frames
 # std / depth: relative, so the same default holds for a model in metres or in COLMAP's arbitrary units.
 DEFAULT_MAX_STD = 0.1
 # The mesh's default: a voxel's fused std / depth <= this x --max-std. The TSDF averages the keyframes
-# (inverse-variance weights), so it can keep what one pixel's std would drop from the cloud; the factor 2
-# was chosen on the HoloLens record (results/reconstruction_colmap.json, eval.colmap_reconstruction: mesh
-# F-score at 5 cm 0.075 / 0.132 / 0.119 for fused std / depth <= 0.1 / 0.2 / 0.3), not on TUM.
+# (inverse-variance weights), so it can keep what one pixel's std would drop from the cloud. Chosen on the
+# HoloLens record (results/reconstruction_colmap.json mesh.by_fused_max_std, eval.colmap_reconstruction),
+# not on TUM: 0.2 keeps 0.1's precision with three times its recall; 0.3 adds a little F-score for a
+# lower precision and 2.7 times the triangles.
 MESH_STD_FACTOR = 2.0
 FEW_POINTS = 0.01  # a cloud with fewer than this fraction of the keyframe pixels gets a warning
 GENERIC_FOLDERS = {"images", "image", "rgb", "color", "colour", "frames", "input", "imgs", "undistorted"}
