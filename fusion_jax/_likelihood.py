@@ -29,7 +29,7 @@ from jaxtyping import Array, ArrayLike, Float, Int
 
 from ._config import FusionConfig
 from ._fusion import safe_log
-from ._photometric import photometric_logits
+from ._photometric import masked_photometric_logits
 
 
 def parallax_weight(
@@ -70,15 +70,15 @@ class AbstractLikelihood(eqx.Module):
     """The three log-factors of a keyframe volume (see the module docstring)."""
 
     @abc.abstractmethod
-    def prior_log(self, probabilities: Float[ArrayLike, "*shape K"], config: FusionConfig) -> Float[
-        Array, "*shape K"
-    ]:
+    def prior_log(
+        self, probabilities: Float[ArrayLike, "*shape K"], config: FusionConfig
+    ) -> Float[Array, "*shape K"]:
         """log q(k) of a prior distribution p (each ray sums to 1), normalised per ray."""
 
     @abc.abstractmethod
-    def warped_log(self, warped: Float[ArrayLike, "*shape K"], config: FusionConfig) -> Float[
-        Array, "*shape K"
-    ]:
+    def warped_log(
+        self, warped: Float[ArrayLike, "*shape K"], config: FusionConfig
+    ) -> Float[Array, "*shape K"]:
         """log W(k) of the previous keyframe's volume warped into this keyframe."""
 
     @abc.abstractmethod
@@ -105,7 +105,8 @@ class AbstractLikelihood(eqx.Module):
 class PaperLikelihood(AbstractLikelihood):
     """The paper's model: the raw prior, the warped volume as it is, and softmax(-SSD / T) per frame with
     T = ``config.photometric_temperature``, every frame independent. Invalid bins get the ray's log-mean
-    likelihood over its valid bins (``photometric_logits``), a ray with no valid bin a uniform factor."""
+    likelihood over its valid bins (``masked_photometric_logits``), a ray with no valid bin a uniform
+    factor."""
 
     def prior_log(self, probabilities, config):
         log_p = safe_log(probabilities, config)
@@ -116,10 +117,8 @@ class PaperLikelihood(AbstractLikelihood):
 
     def frame(self, masked, steps, frame_index, config):
         del steps, frame_index  # every frame counts fully, whatever its parallax
-        masked = jnp.asarray(masked)
-        valid = masked < jnp.inf
         # Up to a per-ray constant (the volume is renormalised per ray): no log-softmax needed.
-        return FrameLikelihood(photometric_logits(jnp.where(valid, masked, 0.0), valid, config))
+        return FrameLikelihood(masked_photometric_logits(masked, config))
 
 
 # The default model of the mapper (equinox modules are immutable: one shared instance is safe).

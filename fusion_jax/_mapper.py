@@ -251,12 +251,18 @@ def _no_information_for_nan(log_l: Float[Array, "*shape K"]) -> Float[Array, "*s
     return jnp.where(count > 0, jnp.where(nan, log_mean, x), 0.0)
 
 
-def _fused(state, likelihood, config):
+def _fused(state, likelihood, config, *, finite: bool = False):
     """``state`` after multiplying in one frame's evidence: the evidence grows, the scale estimate (if it
-    adapts) is redone on all of it, and the volume is rebuilt from its factors."""
+    adapts) is redone on all of it, and the volume is rebuilt from its factors.
+
+    ``finite``: the likelihood is known to have no NaN (the mapper's own, made from a ``masked_ssd``,
+    where a NaN SSD is already an invalid bin), so ``_no_information_for_nan``, four (H, W, K) passes
+    that XLA:CPU writes out one by one, is skipped; a likelihood handed to ``fuse_frame`` gets it."""
     if not isinstance(likelihood, FrameLikelihood):  # a plain log-likelihood volume
         likelihood = FrameLikelihood(likelihood)
-    log_l = _no_information_for_nan(likelihood.log_likelihood_for(state.probabilities))
+    log_l = likelihood.log_likelihood_for(state.probabilities)
+    if not finite:
+        log_l = _no_information_for_nan(log_l)
     evidence = state.evidence + log_l
     evidence = evidence - jax.lax.stop_gradient(jnp.max(evidence, axis=-1, keepdims=True))
     scale, prior_log = state.scale, state.prior_log
@@ -274,7 +280,7 @@ def _fused(state, likelihood, config):
 
 @jit
 def _fuse_ssd(state, masked, steps, config):
-    return _fused(state, _likelihood_of_ssd(state, masked, steps, config), config)
+    return _fused(state, _likelihood_of_ssd(state, masked, steps, config), config, finite=True)
 
 
 # Each frame is two compilations, not one: the cost volume, then what it becomes. Compiled together,

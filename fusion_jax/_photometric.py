@@ -228,6 +228,22 @@ def masked_exponentials(
     return valid, count, x, jnp.where(valid, jnp.exp(x), 0.0)
 
 
+def masked_photometric_logits(
+    masked: Float[ArrayLike, "*shape K"], config: FusionConfig
+) -> Float[Array, "*shape K"]:
+    """``photometric_logits`` of a ``masked_ssd`` (+inf marks an invalid bin), shifted per ray so that
+    its best valid bin is 0: x_k = (s - SSD_k) / T (s the ray's smallest valid SSD) at the valid bins, the
+    log-mean log(sum(exp x) / n) at the invalid ones, 0 on a ray with no valid bin. The same values as
+    ``photometric_logits`` up to the per-ray constant s / T (fusion renormalises each ray), from the one
+    pass of ``masked_exponentials``: the mapper's update no longer needs the max, the count and the
+    logsumexp of ``photometric_logits`` as separate (H, W, K) passes, which XLA:CPU writes out one by
+    one (``make bench`` records the update's time)."""
+    valid, count, x, e = masked_exponentials(masked, config.photometric_temperature)
+    # sum(e) >= 1 where count > 0 (e = 1 at the best valid bin): the log is finite; 0 elsewhere.
+    neutral = jnp.log(jnp.maximum(jnp.sum(e, axis=-1, keepdims=True), 1.0) / jnp.maximum(count, 1.0))
+    return jnp.where(valid, x, jnp.where(count > 0, neutral, 0.0))
+
+
 def fuse_masked_ssd(
     probabilities: Float[ArrayLike, "*shape K"], masked: Float[ArrayLike, "*shape K"], config: FusionConfig
 ) -> Float[Array, "*shape K"]:

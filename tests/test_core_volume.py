@@ -258,3 +258,31 @@ def test_fuse_photometric_is_the_log_domain_update_in_one_pass(shape):
         assert np.all(np.isfinite(np.asarray(g)))
     g_ssd = np.asarray(grads[1])
     assert np.all(g_ssd[~as_invalid] == 0) and np.any(g_ssd[as_invalid] != 0)  # invalid bins do not count
+
+
+@pytest.mark.parametrize("shape", [(5, 16), (3, 4, 64)])
+def test_masked_photometric_logits_are_photometric_logits_up_to_a_per_ray_constant(shape):
+    # The mapper's paper likelihood (one pass over a masked SSD) against the documented logits: equal
+    # after removing each ray's constant (the log-softmax of both), with invalid bins, a ray with no
+    # valid bin (0 everywhere), a NaN SSD (invalid) and SSDs far apart (exp underflow).
+    from fusion_jax._photometric import masked_photometric_logits, masked_ssd
+
+    cfg = fj.FusionConfig()
+    rng = np.random.default_rng(3)
+    ssd = rng.uniform(0, 40, shape).astype(np.float32)
+    ssd.reshape(-1, shape[-1])[0, :3] = [0.0, 900.0, 2000.0]
+    valid = rng.uniform(size=shape) > 0.3
+    valid.reshape(-1, shape[-1])[1] = False
+    ssd.reshape(-1, shape[-1])[2, 5] = np.nan
+    as_invalid = valid & ~np.isnan(ssd)
+    got = np.asarray(masked_photometric_logits(masked_ssd(ssd, valid), cfg))
+    want = np.asarray(fj.photometric_logits(np.nan_to_num(ssd), as_invalid, cfg))
+    assert np.all(np.isfinite(got))
+    np.testing.assert_allclose(
+        jax.nn.log_softmax(got, -1), jax.nn.log_softmax(want, -1), rtol=1e-5, atol=1e-4
+    )
+    assert np.all(got.reshape(-1, shape[-1])[1] == 0.0)
+    # The best valid bin of every ray with one is 0 (the shift), the rest below.
+    best = np.where(as_invalid, got, -np.inf).max(-1)
+    has = as_invalid.any(-1)
+    np.testing.assert_allclose(best[has], 0.0, atol=1e-6)
