@@ -27,6 +27,7 @@ from ._config import FusionConfig as FusionConfig
 from ._extraction import argmax_depth as argmax_depth
 from ._extraction import expected_depth as expected_depth
 from ._extraction import extract_depth as extract_depth
+from ._extraction import extraction_cost as extraction_cost
 from ._fusion import fuse as fuse
 from ._fusion import fuse_log_likelihood as fuse_log_likelihood
 from ._image import box_sum_3x3 as box_sum_3x3

@@ -61,11 +61,21 @@ def initial_depth(
 _initial_depth = jit(initial_depth)
 
 
-@jit
-def _extract_depth(probabilities, depth0, intrinsics, config, regulariser, solver):
+def extraction_cost(
+    probabilities: Float[ArrayLike, "H W K"],
+    intrinsics: Intrinsics,
+    config: FusionConfig,
+    regulariser: AbstractRegulariser,
+) -> ExtractionCost:
+    """The cost c(d) ``extract_depth`` minimises for this volume, camera and regulariser (unchecked)."""
     h, w = config.shape
     rays = intrinsics.rays(h, w)
-    cost = ExtractionCost(safe_log(probabilities, config), regulariser.prepare(rays), rays, config)
+    return ExtractionCost(safe_log(probabilities, config), regulariser.prepare(rays), rays, config)
+
+
+@jit
+def _extract_depth(probabilities, depth0, intrinsics, config, regulariser, solver):
+    cost = extraction_cost(probabilities, intrinsics, config, regulariser)
     # argmax is piecewise constant (zero derivative); the expected depth is smooth: NoSolver and the
     # unrolled PaperGD differentiate through it (see AbstractExtractionSolver.solve).
     return solver.solve(cost, depth0)

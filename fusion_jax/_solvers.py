@@ -64,6 +64,11 @@ class ExtractionResult(optx.RESULTS):  # pyright: ignore
         "The line search was rejecting every step it tried, 10 or more in a row, when the step budget ran "
         "out: the direction does not descend (a wrong gradient or model)."
     )
+    budget = (
+        "The solve stopped at its step budget, and that budget is a stopping rule fitted together with "
+        "lambda (an early stop: the fitted extraction, ``train.calibrate_extraction``), not a cap it ran "
+        "into: the depth it returns is the estimate the rule chose, short of the cost's minimum."
+    )
 
 
 # ``stop_reason``'s labels, one per cause (several optimistix results share a cause).
@@ -74,6 +79,7 @@ STOP_REASONS = {
     "nonlinear_divergence": "divergence",
     "nonfinite": "divergence",
     "line_search_failed": "line search",
+    "budget": "budget",
     "singular": "linear solve",
     "breakdown": "linear solve",
     "stagnation": "linear solve",
@@ -88,8 +94,8 @@ LINE_SEARCH_FAILED_STEP = 2.0**-10
 
 def stop_reason(result) -> str:
     """Why a solve stopped, from its ``Extraction.result`` (or any optimistix ``RESULTS`` value):
-    "converged", "step cap", "divergence" (non-finite or diverging iterates), "line search" or
-    "linear solve"."""
+    "converged", "budget" (the fitted step budget of an ``early_stop`` solver: its rule, not a failure),
+    "step cap", "divergence" (non-finite or diverging iterates), "line search" or "linear solve"."""
     result = _as_result(result)
     for name, label in STOP_REASONS.items():
         if bool(result == getattr(ExtractionResult, name)):
@@ -135,7 +141,8 @@ class Extraction(eqx.Module):
     budget) for ``StencilNewton`` and ``HierarchicalLBFGS``; for ``PaperGD`` (a fixed step count) whether
     its last step was within its tolerance, |delta d| <= atol + rtol |d| at every pixel; always true for
     ``NoSolver``. ``result``: why the solve stopped, an ``ExtractionResult`` (``stop_reason`` names it:
-    converged, step cap, divergence, line search, linear solve).
+    converged, budget, step cap, divergence, line search, linear solve). A solve stopped by its fitted
+    budget (``StencilNewton(early_stop=True)``) is not converged, and its result says so: "budget".
     """
 
     depth: Float[Array, "H W"]
@@ -263,6 +270,11 @@ class StencilNewton(AbstractExtractionSolver):
     setting) it reaches a 15 % lower cost in fewer steps, and on fr1/rpy keyframes it converges in
     90-140 steps where plain Newton needs 130-210 (``python -m eval.solver_trace``). Without a
     regulariser the pixels are independent and each takes its own line search (``_separable.py``).
+
+    ``early_stop``: ``max_steps`` is a stopping rule fitted with lambda (``train.calibrate_extraction``
+    picks the budget whose depth is best on held-out real volumes: at a small lambda the cost's minimum
+    is not the best depth, and a few Newton steps from the argmax are), so a solve that reaches it
+    reports ``ExtractionResult.budget`` ("budget") instead of the step cap.
     """
 
     rtol: float = eqx.field(static=True, default=1e-4)
@@ -271,10 +283,13 @@ class StencilNewton(AbstractExtractionSolver):
     cg_steps: int = eqx.field(static=True, default=5)
     curvature_floor: float = eqx.field(static=True, default=KDE_CURVATURE_FLOOR)
     momentum: float = eqx.field(static=True, default=0.9)
+    early_stop: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         _check_tolerances(self)
         check_count(self.max_steps, "max_steps")
+        if not isinstance(self.early_stop, bool):
+            raise ValueError(f"early_stop: need True or False, got {self.early_stop!r}")
         check_count(self.cg_steps, "cg_steps")
         check_weight(self.curvature_floor, "curvature_floor", positive=True)
         check_weight(self.momentum, "momentum")
@@ -315,8 +330,64 @@ class StencilNewton(AbstractExtractionSolver):
             final,
             sol.stats["num_steps"].astype(jnp.int32),
             sol.result == optx.RESULTS.successful,
-            _optimistix_result(sol),
+            self._rule(_optimistix_result(sol)),
         )
+
+    def _rule(self, result: ExtractionResult) -> ExtractionResult:
+        """``result``, with the step cap named the rule's stop ("budget") for an ``early_stop`` solver."""
+        if not self.early_stop:
+            return result
+        capped = result == ExtractionResult.nonlinear_max_steps_reached
+        return ExtractionResult.where(capped, ExtractionResult.budget, result)
+
+    def iterates(
+        self, cost: ExtractionCost, depth0: Float[Array, "H W"], budgets: tuple[int, ...]
+    ) -> tuple[Float[Array, "B H W"], Int[Array, " B"], Bool[Array, " B"]]:
+        """The depth map ``dataclasses.replace(self, max_steps=b).solve(cost, depth0)`` returns for each
+        ``b`` in ``budgets``, from one solve: (depths, steps, converged), each stacked over the budgets.
+
+        One optimistix loop (``init``, then ``step`` until ``terminate``, as ``optx.minimise`` runs it) to
+        the largest budget or convergence, keeping the iterate after each budget's step count: the solve
+        to budget b takes exactly the first b steps of the longer one. For fitting the budget
+        (``train.calibrate_extraction``); no derivatives (the iterates are not optima). Needs a
+        regulariser (a separable cost is solved per pixel, see ``solve``).
+        """
+        if not budgets or any(int(b) < 1 for b in budgets):
+            raise ValueError(f"budgets: need step counts >= 1, got {budgets!r}")
+        y0 = jax.lax.stop_gradient(depth0)
+        fixed = jax.lax.stop_gradient(cost)
+        solver = self.minimiser(fixed)
+        if solver.descent.coupling.hessian(y0) is None:
+            raise ValueError("iterates: the cost has no regulariser (its pixels are solved one by one)")
+
+        def fn(y, c):
+            return c(y), None
+
+        f_struct = jax.ShapeDtypeStruct((), y0.dtype)
+        state = solver.init(fn, y0, fixed, {}, f_struct, None, _TAGS)
+        dynamic, static = eqx.partition(state, eqx.is_array)
+        marks = jnp.asarray(budgets, jnp.int32)
+        done0, result0 = solver.terminate(fn, y0, fixed, {}, state, _TAGS)
+        kept = jnp.broadcast_to(y0, (len(budgets), *y0.shape))
+
+        def running(carry):
+            _, n, _, done, result, _ = carry
+            return ~done & (result == optx.RESULTS.successful) & (n < max(budgets))
+
+        def body(carry):
+            y, n, dyn, _, _, kept = carry
+            y_new, new_state, _ = solver.step(fn, y, fixed, {}, eqx.combine(static, dyn), _TAGS)
+            done, result = solver.terminate(fn, y, fixed, {}, new_state, _TAGS)  # as optimistix's loop
+            result = optx.RESULTS.where(jnp.all(jnp.isfinite(y)), result, optx.RESULTS.nonfinite)
+            kept = jnp.where((marks == n + 1)[:, None, None], y_new, kept)
+            return y_new, n + 1, eqx.partition(new_state, eqx.is_array)[0], done, result, kept
+
+        y, n, _, done, _, kept = jax.lax.while_loop(
+            running, body, (y0, jnp.asarray(0, jnp.int32), dynamic, done0, result0, kept)
+        )
+        # A budget beyond the step the solve stopped at returns where it stopped.
+        kept = jnp.where((marks > n)[:, None, None], y, kept)
+        return fixed.clip(kept), jnp.minimum(marks, n), done & (n <= marks)
 
     def _solve_separable(self, cost, d0, bounds):
         """c = sum_i phi_i: a line search per pixel (``separable_newton``), and the implicit function

@@ -466,17 +466,31 @@ def regulariser_study(frames, start, following, prior, config, cal) -> dict[str,
     return out
 
 
-def adapted_scale(frames, start, following, prior, config, likelihood, scale, previous):
-    """The keyframe's scale estimate as the mapper makes it, and the sequence's belief after it: the
-    keyframe fuses its ``following`` frames with ``likelihood`` and the scale model ``scale``, starting
-    from the sequence's belief ``previous`` (None: the model's initial belief)."""
+def fused_keyframe(frames, start, following, prior, config, likelihood, scale, previous) -> fj.KeyframeState:
+    """The keyframe at ``start`` as the mapper fuses it: its ``prior`` with ``likelihood`` and the scale
+    model ``scale``, starting from the sequence's belief ``previous`` about the prior's scale (None: the
+    model's initial belief), then its ``following`` frames."""
     kf = frames[start]
     state = fj.init_keyframe(
         kf.image, kf.pose, prior, config, calibration=likelihood, scale=scale, scale_sequence=previous
     )
     for f in frames[start + 1 : start + 1 + following]:
         state = fj.add_frame(state, f.image, f.pose, f.intrinsics, config)
+    return state
+
+
+def adapted_scale(frames, start, following, prior, config, likelihood, scale, previous):
+    """The keyframe's scale estimate as the mapper makes it (``fused_keyframe``), and the sequence's
+    belief after it."""
+    state = fused_keyframe(frames, start, following, prior, config, likelihood, scale, previous)
     return state.scale, fj.sequence_scale(state)
+
+
+def keyframe_starts(frames, every: int, following: int, holdout: float) -> tuple[list[int], int]:
+    """A calibration sequence's keyframes: a start every ``every`` frames that has ``following`` frames
+    after it, and how many at the tail are held out (the last ``holdout`` fraction, at least one)."""
+    starts = list(range(0, len(frames) - following, every))
+    return starts, max(1, int(round(holdout * len(starts))))
 
 
 def _collect(sources, config, args, log, t0, *, likelihood, scale):
@@ -487,8 +501,7 @@ def _collect(sources, config, args, log, t0, *, likelihood, scale):
     rng = np.random.default_rng(0)
     fit_parts, fit_sources, held_parts, held_index = [], [], [], []
     for name, frames, network in sources:
-        starts = list(range(0, len(frames) - args.following, args.every))
-        n_held = max(1, int(round(args.holdout * len(starts))))
+        starts, n_held = keyframe_starts(frames, args.every, args.following, args.holdout)
         sequence = None  # the sequence's belief about its scale, keyframe to keyframe
         for j, start in enumerate(starts):
             prior = network.predict(frames[start].image, frames[start].intrinsics)
@@ -574,8 +587,7 @@ def fit_warp(args, network, ckpt, sources, config, log, argv=None) -> int:
     fit_parts, fit_sources, held_parts = [], [], []
     t0 = time.perf_counter()
     for name, frames, source_network in sources:
-        starts = list(range(0, len(frames) - args.following, args.every))
-        n_held = max(1, int(round(args.holdout * len(starts))))
+        starts, n_held = keyframe_starts(frames, args.every, args.following, args.holdout)
         for j in range(1, len(starts)):
             s = warp_samples(
                 frames,

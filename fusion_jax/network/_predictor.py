@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import jax
@@ -16,7 +17,9 @@ from .._camera import Intrinsics
 from .._config import FusionConfig
 from .._likelihood import AbstractLikelihood, PaperLikelihood
 from .._prior import Prior, constant_prior
+from .._regularisers import NormalRegulariser
 from .._scale import AbstractScaleModel, FixedScale, ScaleAdaptation
+from .._solvers import StencilNewton
 from ._checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from ._model import DepthPriorNet
 
@@ -108,6 +111,44 @@ class PriorNetwork:
         if stored is None:
             return FixedScale()
         return ScaleAdaptation.from_dict({k: v for k, v in stored.items() if k not in _FIT_RECORDS})
+
+    @property
+    def lambda_normal(self) -> float:
+        """The normal term's weight for this network's normals (``python -m train.calibrate`` or
+        ``python -m train.calibrate_extraction``; the paper's 1e7 for a checkpoint without one)."""
+        return float(self.metadata.get("lambda_normal", NormalRegulariser.paper_weight))
+
+    @property
+    def extraction_solver(self) -> StencilNewton:
+        """The solver of the normal term's extraction at ``lambda_normal``: the stopping rule that
+        ``python -m train.calibrate_extraction`` fitted together with lambda (``extraction`` in the
+        metadata), ``StencilNewton(max_steps=..., rtol=..., early_stop=...)``; ``StencilNewton()`` (to
+        convergence) for a checkpoint without one. A rule fitted at another lambda than the checkpoint's
+        ``lambda_normal`` (which ``train.calibrate`` rewrites) does not apply: ``StencilNewton()``, with
+        a warning. ValueError on a missing or out-of-range value."""
+        stored = self.metadata.get("extraction")
+        if stored is None:
+            return StencilNewton()
+        try:
+            fitted_at = float(stored["lambda_normal"])
+            solver = StencilNewton(
+                max_steps=int(stored["max_steps"]),
+                rtol=float(stored["rtol"]),
+                atol=float(stored.get("atol", StencilNewton.atol)),
+                early_stop=bool(stored["early_stop"]),
+            )
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"extraction: a bad stopping rule in the metadata ({e!r})") from None
+        if not np.isclose(fitted_at, self.lambda_normal, rtol=1e-6, atol=0.0):
+            warnings.warn(
+                f"the checkpoint's extraction rule was fitted at lambda_normal = {fitted_at:g}, not at its "
+                f"lambda_normal = {self.lambda_normal:g}: extracting to convergence instead (rerun "
+                "python -m train.calibrate_extraction)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            return StencilNewton()
+        return solver
 
     @property
     def canonical_focal(self) -> float | None:
