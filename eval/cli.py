@@ -235,6 +235,8 @@ def _run(args, out_root: Path, argv=None) -> int:
             for lam in (args.lambda_normal, prior_source.lambda_normal, fj.NormalRegulariser.paper_weight)
             if lam is not None
         )
+        if lambda_normal != prior_source.lambda_normal:  # the fitted stopping rule is for its own lambda
+            prior_source.extraction_solver = fj.StencilNewton()
     except (DataError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -22,6 +22,9 @@ class PriorSource:
     # The prior's scale: fixed (the paper's), or adapted to the sequence (`python -m train.calibrate_scale`).
     scale_model: fj.AbstractScaleModel = fj.FixedScale()
     scale_name: str = "fixed"
+    # The normal term's extraction at ``lambda_normal``: to convergence, or the stopping rule fitted with
+    # lambda (`python -m train.calibrate_extraction`, ``PriorNetwork.extraction_solver``).
+    extraction_solver: fj.AbstractExtractionSolver = fj.StencilNewton()
 
     def __init__(self, config: fj.FusionConfig):
         self.config = config
@@ -61,6 +64,10 @@ class NetworkPriorSource(PriorSource):
             self.scale_model = self.network.scale_model
         except (TypeError, ValueError) as e:
             raise DataError(f"{self.name}: bad scale_adaptation in the checkpoint ({e})") from None
+        try:  # written by `python -m train.calibrate_extraction`
+            self.extraction_solver = self.network.extraction_solver
+        except ValueError as e:
+            raise DataError(f"{self.name}: {e}") from None
         if "scale_adaptation" in meta:
             self.scale_name = "adaptive (" + ", ".join(
                 f"{k} {v:.3g}" for k, v in self.scale_model.to_dict().items()
@@ -72,6 +79,15 @@ class NetworkPriorSource(PriorSource):
     def constant(self, prior: fj.Prior) -> fj.Prior:
         p = fj.constant_prior(self.histogram, self.config).probabilities
         return fj.Prior(p, prior.normals, prior.boundaries)
+
+
+def solver_name(solver: fj.AbstractExtractionSolver) -> str:
+    """How a table names an extraction solver: the fitted early stop says it is one."""
+    if isinstance(solver, fj.StencilNewton) and solver.early_stop:
+        return f"StencilNewton stopped at the fitted budget of {solver.max_steps} steps"
+    if isinstance(solver, fj.StencilNewton):
+        return f"StencilNewton to convergence (at most {solver.max_steps} steps)"
+    return type(solver).__name__
 
 
 def make_prior_source(kind: str, config: fj.FusionConfig, checkpoint: str | None = None) -> PriorSource:

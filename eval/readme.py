@@ -12,6 +12,8 @@ Reads the run summaries in ``results/`` (committed; each names the command and m
 - ``reconstruction_*.json``: ``python -m eval.score_reconstruction --json``'s scores of a
   ``fusion-jax reconstruct`` run against GT depth the command never read;
 - ``ray_scaling.json``: ``python -m eval.ray_scaling``'s sequential vs Ray wall time;
+- ``extraction_calibration.json``: ``python -m train.calibrate_extraction --report``'s fit of the
+  extraction's stopping rule with lambda;
 
 and, over every ``<sequence>.json``, the combined table a multi-sequence ``python -m eval`` writes
 (``eval.report.combined_table``),
@@ -53,7 +55,11 @@ BENCH_ROWS = (
     ("extraction_continued_steps", "steps of a solve continued from it (100x tighter, no momentum)", ""),
     ("extraction_l1_rel_to_continued", "L1-rel between the two depth maps", ""),
     ("extraction_continued_cost_drop_rel", "relative cost drop of the continued solve", ""),
-    ("extraction_calibrated_ms", "extraction at the calibrated settings (what `make eval` runs)", "ms"),
+    (
+        "extraction_calibrated_ms",
+        "extraction at the shipped settings (its stopping rule fitted with lambda; what `make eval` runs)",
+        "ms",
+    ),
     ("extraction_calibrated_steps", "its steps", ""),
     ("extraction_calibrated_cost", "its cost", ""),
     ("extraction_calibrated_continued_steps", "steps of a solve continued from its result", ""),
@@ -62,7 +68,10 @@ BENCH_ROWS = (
     ("gd100_calibrated_ms", "the paper's 100-step gradient descent, calibrated settings", "ms"),
     ("gd100_calibrated_cost", "its cost", ""),
     ("gd100_calibrated_steps", "its steps", ""),
-    ("extraction_calibrated_vs_gd100", "extraction / GD100 time", "x"),
+    ("extraction_calibrated_vs_gd100", "extraction at the shipped settings / GD100 time", "x"),
+    ("converged_calibrated_ms", "StencilNewton to convergence, calibrated settings", "ms"),
+    ("converged_calibrated_steps", "its steps", ""),
+    ("converged_calibrated_cost", "its cost", ""),
     ("lbfgs_ms", "optimistix L-BFGS in a hierarchical basis, lambda 1e7", "ms"),
     ("lbfgs_steps", "its steps", ""),
     ("gd100_ms", "the paper's 100-step gradient descent, lambda 1e7", "ms"),
@@ -309,6 +318,64 @@ def scale_section(c: dict) -> list[str]:
     return [*lines, ""]
 
 
+def extraction_section(c: dict) -> list[str]:
+    """The stopping rule fitted with lambda (``python -m train.calibrate_extraction --report``)."""
+    rule, chosen, previous = c["rule"], c["at_chosen_lambda"], c.get("at_previous_lambda")
+    kind = "stopped at" if rule["early_stop"] else "to convergence, at most"
+    lines = [
+        "### The extraction's stopping rule (`python -m train.calibrate_extraction`)",
+        "",
+        *provenance_lines("extraction_calibration.json", c),
+        f"Fitted on {', '.join(c['sources'])} (never TUM): {c['keyframes']['all']} keyframes, each fused "
+        f"with its {c['following']} following frames; score: {c['score']} (tail: the "
+        f"{c['keyframes']['tail']} keyframes `train.calibrate_fusion` held out). Chosen: lambda = "
+        f"{rule['lambda_normal']:g}, StencilNewton {kind} {rule['max_steps']} steps. Its time / GD100's at "
+        f"that lambda, measured in the same process: {c['time_vs_gd100']:.3f} (converged: "
+        f"{c['converged_time_vs_gd100']:.3f}).",
+        "",
+        "| extraction | lambda | L1-rel | L1-rel tail | mean steps | cost vs GD100 (relative) |",
+        "|---|---|---|---|---|---|",
+        f"| argmax | - | {c['argmax']['l1_rel']:.4f} | {c['argmax']['l1_rel_tail']:.4f} | 0 | - |",
+    ]
+
+    def rows(lam, at):
+        gd = at["gd100"]
+        out = [f"| GD100 | {lam:g} | {gd['l1_rel']:.4f} | {gd['l1_rel_tail']:.4f} | 100 | 0 |"]
+        for label, key in (("StencilNewton, 100 steps", "stencil_newton_100"), ("converged", "converged")):
+            r = at.get(key)
+            if r is not None:
+                out.append(
+                    f"| {label} | {lam:g} | {r['l1_rel']:.4f} | {r['l1_rel_tail']:.4f} | "
+                    f"{r['mean_steps']:.1f} | {r['cost_minus_gd100_rel']:+.3f} |"
+                )
+        return out
+
+    if previous is not None and previous["lambda_normal"] != rule["lambda_normal"]:
+        lines += rows(previous["lambda_normal"], previous)
+    lines += rows(rule["lambda_normal"], chosen)
+    lines.append(
+        f"| **the rule** | {rule['lambda_normal']:g} | {rule['l1_rel']:.4f} | {rule['l1_rel_tail']:.4f} | "
+        f"{rule['mean_steps']:.1f} | {rule['cost_minus_gd100_rel']:+.3f} |"
+    )
+    budgets = sorted({r["max_steps"] for r in c["candidates"]})
+    lines += [
+        "",
+        "L1-rel of every (lambda, budget) (the last column: converged; in parentheses: a cost above GD100's "
+        "on some volume, not eligible):",
+        "",
+        "| lambda | " + " | ".join(str(b) for b in budgets) + " |",
+        "|---|" + "---|" * len(budgets),
+    ]
+
+    def cell(r):
+        return "-" if r is None else f"{r['l1_rel']:.4f}" if r["below_gd100"] else f"({r['l1_rel']:.4f})"
+
+    for lam in sorted({r["lambda_normal"] for r in c["candidates"]}):
+        by = {r["max_steps"]: r for r in c["candidates"] if r["lambda_normal"] == lam}
+        lines.append(f"| {lam:g} | " + " | ".join(cell(by.get(b)) for b in budgets) + " |")
+    return [*lines, ""]
+
+
 def warp_section(w: dict) -> list[str]:
     """The warp weight gamma fitted by ``train.calibrate_fusion --warp-only`` on keyframe pairs."""
     nll = {k: w[k]["fused"] for k in ("heldout_nll_without_warping", "heldout_nll_warp_weight_1")}
@@ -390,6 +457,7 @@ def render(results: Path) -> str:
         "calibration_warp.json",
         "scale_calibration.json",
         "ray_scaling.json",
+        "extraction_calibration.json",
     }
     evals = [
         p
@@ -411,6 +479,8 @@ def render(results: Path) -> str:
         lines += warp_section(json.loads((results / "calibration_warp.json").read_text()))
     if (results / "scale_calibration.json").is_file():
         lines += scale_section(json.loads((results / "scale_calibration.json").read_text()))
+    if (results / "extraction_calibration.json").is_file():
+        lines += extraction_section(json.loads((results / "extraction_calibration.json").read_text()))
     if (results / "prior_comparison.json").is_file():
         lines += prior_section(json.loads((results / "prior_comparison.json").read_text()))
     for p in sorted(results.glob("reconstruction_*.json")):

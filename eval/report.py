@@ -98,9 +98,17 @@ def tables_from_metrics(m: dict, heading: str = "#") -> str:
             + " (per keyframe in metrics.json).",
             "",
         ]
+    if m.get("extraction"):
+        lines += [f"The normal term's extraction: {m['extraction']}.", ""]
     if m.get("unconverged"):
         rows = ", ".join(f"{k} {v}{_stop_reasons(m, k)}" for k, v in m["unconverged"].items())
         lines += [f"Extractions that did not converge (keyframes per row, why where recorded): {rows}.", ""]
+    if m.get("stopped_by_rule"):
+        rows = ", ".join(f"{k} {v}" for k, v in m["stopped_by_rule"].items())
+        lines += [
+            f"Extractions stopped by the fitted step budget, as the rule says (keyframes per row): {rows}.",
+            "",
+        ]
     skipped = {
         f"{t}/{r}": v["nonfinite_maps"] for t in TITLES for r, v in m[t].items() if v.get("nonfinite_maps")
     }
@@ -135,7 +143,8 @@ def _stop_reasons(m: dict, row: str) -> str:
     reasons: dict[str, int] = {}
     for k in m.get("per_keyframe", []):
         solve = k["rows"].get(row, {})
-        if not solve.get("converged", True) and solve.get("stop_reason"):
+        stopped = not solve.get("converged", True) and not solve.get("stopped_by_rule", False)
+        if stopped and solve.get("stop_reason"):
             reasons[solve["stop_reason"]] = reasons.get(solve["stop_reason"], 0) + 1
     return " (" + ", ".join(f"{r} {n}" for r, n in reasons.items()) + ")" if reasons else ""
 
@@ -193,6 +202,8 @@ def metrics_json(result: EvaluationResult, sequence: str) -> dict:
         stage_times_s=result.stage_times_s,
         dropped=result.dropped,
         unconverged=result.unconverged(),
+        stopped_by_rule=result.stopped_by_rule(),
+        extraction=result.extraction,
         failed_keyframes=sum(
             1 for k in result.keyframes if any(not np.isfinite(m["l1_rel"]) for m in k.metrics.values())
         ),

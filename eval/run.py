@@ -37,7 +37,7 @@ import fusion_jax as fj
 from fusion_jax.data import Frame
 
 from .metrics import average_metrics, depth_metrics, error_sums, pooled_metrics
-from .priors import PriorSource
+from .priors import PriorSource, solver_name
 from .probabilistic import (
     average_probabilistic,
     pool_probabilistic_sums,
@@ -78,7 +78,8 @@ class KeyframeResult:
     frames_fused: int
     metrics: dict[tuple[str, str], dict[str, float]]
     sums: dict[tuple[str, str], dict[str, float]]
-    solves: dict[tuple[str, str], dict[str, int | bool]]  # each row's extraction: steps, converged
+    # Each row's extraction: steps, converged, stop_reason and stopped_by_rule (stopped at the fitted budget)
+    solves: dict[tuple[str, str], dict[str, int | bool | str]]
     image: np.ndarray
     gt: np.ndarray
     # The fused volume's estimate of the prior's scale (factor and std of its log), and, as a diagnostic
@@ -104,6 +105,7 @@ class EvaluationResult:
     lambda_normal: float | None = None
     calibration: str = "paper"
     scale_model: str = "fixed"
+    extraction: str | None = None  # the normal term's extraction solver (``eval.priors.solver_name``)
     # Wall time of each stage, in seconds: network (priors), photometric (add_frame and the keyframe
     # policy's inlier test), warping (new keyframes from old volumes), extraction.
     stage_times_s: dict[str, float] = dataclasses.field(default_factory=dict)
@@ -113,10 +115,20 @@ class EvaluationResult:
     machine: dict[str, str | int] = dataclasses.field(default_factory=dict)
 
     def unconverged(self) -> dict[str, int]:
-        """Per table row "table/row", the number of keyframes whose extraction stopped unconverged."""
+        """Per table row "table/row", the number of keyframes whose extraction stopped unconverged, other
+        than at the fitted budget of its stopping rule (``stopped_by_rule``: that is the rule, not a
+        failure)."""
+        return self._count(lambda s: not s["converged"] and not s.get("stopped_by_rule", False))
+
+    def stopped_by_rule(self) -> dict[str, int]:
+        """Per table row "table/row", the number of keyframes whose extraction its fitted step budget
+        stopped (stop reason "budget")."""
+        return self._count(lambda s: s.get("stopped_by_rule", False))
+
+    def _count(self, which) -> dict[str, int]:
         out = {}
         for t, r in VARIANTS:
-            n = sum(1 for k in self.keyframes if (t, r) in k.solves and not k.solves[(t, r)]["converged"])
+            n = sum(1 for k in self.keyframes if (t, r) in k.solves and which(k.solves[(t, r)]))
             if n:
                 out[f"{t}/{r}"] = n
         return out
@@ -189,9 +201,11 @@ class _Keyframe:
         previous: _Keyframe | None,
         clock: _Stopwatch,
         weights: dict[type[fj.AbstractRegulariser], dict[str, float]],
+        solvers: dict[type[fj.AbstractRegulariser], fj.AbstractExtractionSolver],
     ):
         self.index, self.frame, self.config, self.clock = index, frame, config, clock
         self.weights = weights  # each regulariser class's constructor keywords (its weight)
+        self.solvers = solvers  # a regulariser class's own extraction solver, over VARIANTS' (its rule)
         prior = clock.run("network", prior_source, frame.image, frame.intrinsics)
         # Photometric-only: the uniform distribution, with the network's normals for the regulariser.
         photometric_prior = fj.Prior(fj.uniform_prior(config).probabilities, prior.normals, prior.boundaries)
@@ -260,7 +274,11 @@ class _Keyframe:
         self.states["network_scaled"] = eqx.tree_at(lambda s: s.probabilities, fused, fj.prior_volume(fused))
         metrics, sums, depths, solves, cache = {}, {}, {}, {}, {}
         scores, probabilistic, sparsification = {}, {}, {}
-        rows = {key: spec for key, spec in VARIANTS.items() if spec[0] in self.states}
+        rows = {
+            key: (volume, reg, init, self.solvers.get(reg, solver))
+            for key, (volume, reg, init, solver) in VARIANTS.items()
+            if volume in self.states
+        }
         specs = list(dict.fromkeys(rows.values()))  # each distinct extraction once, in table order
 
         def solve(spec):
@@ -276,10 +294,12 @@ class _Keyframe:
             )
 
         for spec, e in zip(specs, self.clock.run_all("extraction", [solve(s) for s in specs]), strict=True):
+            reason = fj.stop_reason(e.result)
             solve_record = {
                 "steps": int(e.steps),
                 "converged": bool(e.converged),
-                "stop_reason": fj.stop_reason(e.result),
+                "stop_reason": reason,
+                "stopped_by_rule": reason == "budget",
             }
             cache[spec] = (np.asarray(e.depth), solve_record)
         for key, spec in rows.items():
@@ -361,6 +381,7 @@ def evaluate_sequence(
 
 def _evaluate(frames, prior_source, config, lambda_normal, progress, clock, start) -> EvaluationResult:
     weights = {fj.NormalRegulariser: {"weight": lambda_normal}}
+    solvers = {fj.NormalRegulariser: prior_source.extraction_solver}
     results: list[KeyframeResult] = []
     current: _Keyframe | None = None
     pixels = None
@@ -378,12 +399,21 @@ def _evaluate(frames, prior_source, config, lambda_normal, progress, clock, star
             if fj.needs_new_keyframe(fraction, config):
                 results.append(current.finish(pixels))
                 current = _Keyframe(
-                    i, frame, prior_source, config, previous=current, clock=clock, weights=weights
+                    i,
+                    frame,
+                    prior_source,
+                    config,
+                    previous=current,
+                    clock=clock,
+                    weights=weights,
+                    solvers=solvers,
                 )
                 pixels = probe_pixels(frame.depth)
                 continue
         if current is None:
-            current = _Keyframe(i, frame, prior_source, config, previous=None, clock=clock, weights=weights)
+            current = _Keyframe(
+                i, frame, prior_source, config, previous=None, clock=clock, weights=weights, solvers=solvers
+            )
             pixels = probe_pixels(frame.depth)
             continue
         current.add(frame)
@@ -398,4 +428,5 @@ def _evaluate(frames, prior_source, config, lambda_normal, progress, clock, star
         calibration=prior_source.calibration_name,
         scale_model=prior_source.scale_name,
         lambda_normal=lambda_normal,
+        extraction=solver_name(prior_source.extraction_solver),
     )

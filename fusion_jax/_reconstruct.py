@@ -49,7 +49,7 @@ from ._mapper import add_frame, init_keyframe, inlier_fraction, needs_new_keyfra
 from ._prior import Prior
 from ._regularisers import AbstractRegulariser, NormalRegulariser
 from ._scale import FIXED_SCALE, AbstractScaleModel
-from ._solvers import AbstractExtractionSolver
+from ._solvers import AbstractExtractionSolver, stop_reason
 from ._uncertainty import depth_std
 from ._views import ViewPlan
 
@@ -68,7 +68,10 @@ class KeyframeDepth:
     std: Float[np.ndarray, "H W"]
     converged: bool
     frames_fused: int
-    references: tuple[int, ...] = ()  # the frames fused, with ``views``; () for the sequential policy
+    references: tuple[int, ...] = ()
+    # Why the extraction stopped (``stop_reason``): "budget" is the fitted stopping rule's stop (the
+    # model's ``solver``), not a failure to converge.
+    stop_reason: str = "converged"  # the frames fused, with ``views``; () for the sequential policy
     # The prior's scale the keyframe's frames estimated (depth = scale x the network's; 1 with
     # ``FixedScale``) and the posterior std of its log: where the poses are not in metres, 1 / scale
     # estimates metres per pose unit.
@@ -93,16 +96,19 @@ class Reconstruction:
 @dataclasses.dataclass(frozen=True)
 class PriorModel:
     """A prior with the settings it is mapped with: ``prior`` (image, intrinsics) -> ``Prior``; the
-    keyframes' likelihood model, scale model and normal-term weight λ.
+    keyframes' likelihood model, scale model, normal-term weight λ and the extraction ``solver`` of the
+    normal term at that λ.
 
-    The defaults are the paper's (raw prior, softmax(-SSD / T) per frame, the network's scale, λ = 1e7);
-    ``shipped_network_prior`` returns the shipped network with the values fitted for it."""
+    The defaults are the paper's (raw prior, softmax(-SSD / T) per frame, the network's scale, λ = 1e7)
+    and ``StencilNewton()`` to convergence; ``shipped_network_prior`` returns the shipped network with
+    the values fitted for it."""
 
     prior: PriorFn
     name: str = "custom"
     likelihood: AbstractLikelihood = PAPER_LIKELIHOOD
     scale: AbstractScaleModel = FIXED_SCALE
     lambda_normal: float = NormalRegulariser.paper_weight
+    solver: AbstractExtractionSolver = DEFAULT_SOLVER
 
 
 def shipped_network_prior(config: FusionConfig | None = None) -> tuple[PriorModel, FusionConfig]:
@@ -111,15 +117,18 @@ def shipped_network_prior(config: FusionConfig | None = None) -> tuple[PriorMode
     Its λ is the normal-term weight calibrated for it (``python -m train.calibrate``, the paper's 1e7
     when the checkpoint has none), its likelihood the fitted ``FusionCalibration``
     (``python -m train.calibrate_fusion``; the paper's model when none) and its scale model the fitted
-    ``ScaleAdaptation`` (``python -m train.calibrate_scale``; ``FixedScale`` when none), all read from
-    the checkpoint's metadata. ``config`` must share the network's bins."""
+    ``ScaleAdaptation`` (``python -m train.calibrate_scale``; ``FixedScale`` when none) and its solver
+    the stopping rule fitted with λ (``python -m train.calibrate_extraction``,
+    ``PriorNetwork.extraction_solver``; ``StencilNewton()`` when none), all read from the checkpoint's
+    metadata. ``config`` must share the network's bins."""
     from .network import PriorNetwork
 
     net = PriorNetwork.from_checkpoint()
     config = FusionConfig() if config is None else config
     net.check_config(config)
-    weight = float(net.metadata.get("lambda_normal", NormalRegulariser.paper_weight))
-    model = PriorModel(net.predict, "network", net.likelihood, net.scale_model, weight)
+    model = PriorModel(
+        net.predict, "network", net.likelihood, net.scale_model, net.lambda_normal, net.extraction_solver
+    )
     return model, config
 
 
@@ -153,7 +162,7 @@ def reconstruct(
     *,
     regulariser: RegulariserSpec | None = None,
     init: Init = "argmax",
-    solver: AbstractExtractionSolver = DEFAULT_SOLVER,
+    solver: AbstractExtractionSolver | None = None,
     views: Sequence[ViewPlan] | None = None,
     progress: bool = False,
 ) -> Reconstruction:
@@ -167,7 +176,9 @@ def reconstruct(
     regulariser: an ``AbstractRegulariser`` for every keyframe (e.g. ``TVRegulariser()``) or a function
     of each keyframe's ``Prior`` (e.g. ``functools.partial(NormalRegulariser.from_prior, weight=10.0)``);
     None is the normal term on each keyframe's prior with the model's λ. ``regulariser`` / ``init`` /
-    ``solver`` go to ``extract_depth``. With a ``ScaleAdaptation`` each keyframe estimates the prior's
+    ``solver`` go to ``extract_depth``; ``solver`` None is the model's with its own normal term
+    (``regulariser`` None), else ``StencilNewton()`` (a stopping rule fitted for one regulariser and λ
+    is not one for another). With a ``ScaleAdaptation`` each keyframe estimates the prior's
     scale from its frames, starting from the last keyframe's estimate (the sequence's).
     views: the keyframes and the frames each fuses (``select_views``); None is the sequential policy.
     Needs at least 2 images.
@@ -175,6 +186,8 @@ def reconstruct(
     model = prior if isinstance(prior, PriorModel) else PriorModel(prior)
     prior, name, calibration, scale = model.prior, model.name, model.likelihood, model.scale
     config = FusionConfig() if config is None else config
+    if solver is None:
+        solver = model.solver if regulariser is None else DEFAULT_SOLVER
     if regulariser is None:
         regulariser = functools.partial(NormalRegulariser.from_prior, weight=model.lambda_normal)
     n = len(images)
@@ -193,6 +206,7 @@ def reconstruct(
             depth=np.asarray(e.depth, np.float32),
             std=np.asarray(depth_std(state.probabilities, config), np.float32),
             converged=bool(e.converged),
+            stop_reason=stop_reason(e.result),
             frames_fused=int(state.frames_fused),
             references=tuple(references),
             scale=float(state.scale.factor),

@@ -387,7 +387,7 @@ class StencilNewton(AbstractExtractionSolver):
         )
         # A budget beyond the step the solve stopped at returns where it stopped.
         kept = jnp.where((marks > n)[:, None, None], y, kept)
-        return fixed.clip(kept), jnp.minimum(marks, n), done & (n <= marks)
+        return jax.vmap(fixed.clip)(kept), jnp.minimum(marks, n), done & (n <= marks)
 
     def _solve_separable(self, cost, d0, bounds):
         """c = sum_i phi_i: a line search per pixel (``separable_newton``), and the implicit function

@@ -42,6 +42,7 @@ from ._prior import uniform_prior
 from ._reconstruct import PriorModel, keep_mask, point_cloud, reconstruct, shipped_network_prior
 from ._regularisers import NormalRegulariser, TVRegulariser
 from ._scale import FixedScale
+from ._solvers import StencilNewton
 from ._views import DEFAULT_REFERENCES, select_views
 from .data import POSE_FORMATS, DataError, atomic_dir, list_images, load_posed_images
 from .data._ply import write_ply
@@ -527,6 +528,7 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
         regulariser, init = "normals", "argmax"
         weight = model.lambda_normal
         make_regulariser = functools.partial(NormalRegulariser.from_prior, weight=weight)
+        solver = model.solver  # the stopping rule fitted with that weight
     else:
         uniform = uniform_prior(config)
 
@@ -540,6 +542,7 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
         regulariser, init = "tv", "expected"
         make_regulariser = TVRegulariser()
         weight = float(make_regulariser.weight)
+        solver = StencilNewton()
     views, plans = _views(args, fmt, posed)
     # A model with sparse points (COLMAP, SfM) is mapped in the network's units, and written back in its
     # own: its poses are divided by the pose units per metre its points give (pose_unit_scale).
@@ -557,6 +560,7 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
         config,
         regulariser=make_regulariser,
         init=init,
+        solver=solver,
         views=plans,
         progress=not args.no_progress,
     )
@@ -619,6 +623,7 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
                 "frames_fused": kf.frames_fused,
                 "references": [names[r] for r in kf.references],
                 "converged": kf.converged,
+                "stop_reason": kf.stop_reason,
                 "median_depth": float(np.median(kf.depth)) * unit,
                 "median_std": float(np.median(kf.std)) * unit,
                 "scale": kf.scale,
@@ -637,6 +642,7 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
             "prior": args.prior,
             "regulariser": regulariser,
             "regulariser_weight": weight,
+            "solver": {"name": type(solver).__name__, **dataclasses.asdict(solver)},
             "likelihood_calibration": "paper"
             if isinstance(model.likelihood, PaperLikelihood)
             else model.likelihood.to_dict(),

@@ -34,6 +34,40 @@ def test_stop_reason_of_each_solver(volume, solver, reason):
     assert bool(e.converged) == (reason == "converged")
 
 
+def test_a_fitted_budget_stop_is_the_rules_not_a_step_cap(volume):
+    """StencilNewton(early_stop=True): reaching max_steps is the rule's stop ("budget"), not converged
+    and not the step cap; one that converges before its budget says so; the evaluation counts a budget
+    stop apart from the unconverged."""
+    from eval.run import EvaluationResult
+
+    reg = fj.TVRegulariser()
+    capped = fj.extract_depth(volume, K, CFG, regulariser=reg, solver=fj.StencilNewton(max_steps=2))
+    rule = fj.extract_depth(
+        volume, K, CFG, regulariser=reg, solver=fj.StencilNewton(max_steps=2, early_stop=True)
+    )
+    assert fj.stop_reason(capped.result) == "step cap" and fj.stop_reason(rule.result) == "budget"
+    assert not bool(rule.converged)
+    np.testing.assert_array_equal(np.asarray(rule.depth), np.asarray(capped.depth))  # the same solve
+    done = fj.extract_depth(volume, K, CFG, regulariser=reg, solver=fj.StencilNewton(early_stop=True))
+    assert fj.stop_reason(done.result) == "converged" and bool(done.converged)
+
+    class Keyframe:  # what EvaluationResult counts of a keyframe: its rows' solve records
+        def __init__(self, **rows):
+            self.solves = {("fusion", "fused"): rows}
+
+    result = EvaluationResult(
+        [
+            Keyframe(converged=False, stop_reason="budget", stopped_by_rule=True),
+            Keyframe(converged=False, stop_reason="step cap", stopped_by_rule=False),
+            Keyframe(converged=True, stop_reason="converged", stopped_by_rule=False),
+        ],
+        frames=3,
+        wall_time_s=0.0,
+        prior="p",
+    )
+    assert result.unconverged() == {"fusion/fused": 1} and result.stopped_by_rule() == {"fusion/fused": 1}
+
+
 def test_a_failing_line_search_is_not_a_step_cap():
     """A gradient pointing uphill: the backtracking search rejects every step until the budget runs out,
     which optimistix reports as the step cap; the extraction's result names the line search."""
