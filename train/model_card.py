@@ -107,6 +107,18 @@ def _data_table(meta: dict) -> list[str]:
     return lines
 
 
+def _extraction_line(meta: dict) -> str:
+    """Where lambda_normal comes from when ``train.calibrate_extraction`` refitted it with the stop."""
+    rule = meta.get("extraction")
+    if not rule:
+        return ""
+    stop = f"stopped at {rule['max_steps']} steps" if rule.get("early_stop") else "to convergence"
+    return (
+        f" `python -m train.calibrate_extraction` refitted lambda with the extraction's stopping rule on "
+        f"held-out real volumes: lambda_normal = {rule['lambda_normal']:g}, StencilNewton {stop}."
+    )
+
+
 def _lineage(meta: dict) -> list[str]:
     lines, depth, node = [], 0, meta
     while node:
@@ -203,7 +215,8 @@ def render_card(meta: dict, comparison: dict) -> str:
             f"{float(k):g}: {v:.3f}"
             for k, v in meta.get("calibration", {}).get("lambda_grid_l1_rel", {}).items()
         )
-        + ").",
+        + ")."
+        + _extraction_line(meta),
         "- Fusion likelihood calibration (`python -m train.calibrate_fusion`, fitted on real non-TUM frames, "
         "each with the priors of a network that did not train on it (this one, or the one a source names): "
         f"{'; '.join(cal.get('fit', {}).get('sources', [])) or 'none'}): "
