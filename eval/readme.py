@@ -14,6 +14,8 @@ Reads the run summaries in ``results/`` (committed; each names the command and m
 - ``ray_scaling.json``: ``python -m eval.ray_scaling``'s sequential vs Ray wall time;
 - ``extraction_calibration.json``: ``python -m train.calibrate_extraction --report``'s fit of the
   extraction's stopping rule with lambda;
+- ``throughput.json``: ``python -m eval.throughput``'s end-to-end times of ``fusion-jax reconstruct``
+  and ``make eval``, cold and warm, with their targets met or missed;
 
 and, over every ``<sequence>.json``, the combined table a multi-sequence ``python -m eval`` writes
 (``eval.report.combined_table``),
@@ -412,6 +414,42 @@ def reconstruction_section(name: str, r: dict) -> list[str]:
     return lines
 
 
+def throughput_section(r: dict) -> list[str]:
+    """``python -m eval.throughput``: reconstruct and eval end to end, cold and warm compilation cache."""
+    rec = r["reconstruct"]
+    lines = [
+        "### Throughput end to end (`python -m eval.throughput`)",
+        "",
+        *provenance_lines("throughput.json", r),
+        f"`{rec['command']}` on `{r['sequence']}` (its images, TUM poses and published intrinsics; no "
+        'depth read), and `make eval` of the same sequence; each a fresh process, "cold" with an '
+        'empty compilation cache, "warm" with the cache the cold run filled.',
+        "",
+        "| run | wall time (s) | frames/s | keyframes | cloud points | 1-min load before |",
+        "|---|---|---|---|---|---|",
+    ]
+    for run in ("cold", "warm"):
+        x = rec[run]
+        lines.append(
+            f"| reconstruct, {run} | {x['wall_time_s']:.1f} | {x['fps']:.2f} | {x['keyframes']} "
+            f"| {x['points']:,} | {x['load_average_1min']} |"
+        )
+    if "eval" in r:
+        for run in ("cold", "warm"):
+            x = r["eval"][run]
+            lines.append(f"| make eval, {run} | {x['wall_time_s']:.1f} | | | | {x['load_average_1min']} |")
+    lines.append("")
+    if "eval" in r:
+        unchanged = "unchanged" if r["eval"]["rows_unchanged"] else "CHANGED"
+        lines += [f"The Network, Photometric and Fused rows of the cold and warm eval: {unchanged}.", ""]
+    for key, t in r["targets"].items():
+        sign = "<=" if key == "eval_warm_s" else ">="
+        lines.append(
+            f"- `{key}`: {t['value']} (target {sign} {t['target']:g}: {'met' if t['met'] else 'MISSED'})"
+        )
+    return lines + [""]
+
+
 def ray_scaling_section(r: dict) -> list[str]:
     """``python -m eval.ray_scaling``: one multi-sequence eval, sequentially and on a local Ray cluster."""
     best = r["best_wall_time_s"]
@@ -471,6 +509,8 @@ def render(results: Path) -> str:
         lines += eval_section(m, name)
     if len(summaries) > 1:
         lines += ["### All sequences", "", combined_table(list(summaries.values())), ""]
+    if (results / "throughput.json").is_file():
+        lines += throughput_section(json.loads((results / "throughput.json").read_text()))
     if (results / "ray_scaling.json").is_file():
         lines += ray_scaling_section(json.loads((results / "ray_scaling.json").read_text()))
     if (results / "calibration.json").is_file():

@@ -281,3 +281,16 @@ def test_eval_cli_rgb_without_depth_and_missing_ground_truth(tiny_sequence, tmp_
     assert main(["--path", str(seq), "--out", str(out), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "groundtruth.txt" in err[0], err
+
+
+def test_throughput_bad_input_is_one_line_exit_2(tmp_path, capsys):
+    from eval.throughput import main as throughput_main
+
+    for argv, needle in [
+        (["--seq", "fr9/nothing"], "--seq fr9/nothing: not one of fr1/"),
+        (["--tum-root", str(tmp_path)], f"{tmp_path / 'rgbd_dataset_freiburg1_rpy'}: no such folder"),
+    ]:
+        assert throughput_main([*argv, "--out", str(tmp_path / "t.json")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / "t.json").exists()
