@@ -32,3 +32,23 @@ def random_variables(model, image_shape, seed=0) -> dict:
         return jnp.zeros(s.shape, s.dtype)
 
     return {k: jax.tree_util.tree_map_with_path(value, shapes[k]) for k in ("params", "batch_stats")}
+
+
+def tiny_checkpoint(path, **metadata):
+    """A checkpoint of the tiny backbone (16 bins, 64x48, random variables) at ``path``, with
+    ``metadata`` added to what loading it needs; returns the saved path."""
+    from fusion_jax.network import DepthPriorNet, save_checkpoint
+
+    model = DepthPriorNet(backbone="tiny", num_bins=16, bottleneck_features=16, decoder_features=(8, 8, 8))
+    meta = {
+        "backbone": "tiny",
+        "num_bins": 16,
+        "bottleneck_features": 16,
+        "decoder_features": [8, 8, 8],
+        "min_depth": 0.1,
+        "max_depth": 12.0,
+        "width": 64,
+        "height": 48,
+        **metadata,
+    }
+    return save_checkpoint(path, random_variables(model, (1, 48, 64, 3)), meta)

@@ -230,6 +230,17 @@ def test_scale_depth_distribution_invariants(shape):
     assert np.isfinite(g) and g > 0
 
 
+def _hard_ssd_case(rng, shape):
+    """SSDs and validity with the hard cases: SSDs far apart on ray 0 (exp underflow), no valid bin on
+    ray 1, a NaN SSD on ray 2."""
+    ssd = rng.uniform(0, 40, shape).astype(np.float32)
+    ssd.reshape(-1, shape[-1])[0, :3] = [0.0, 900.0, 2000.0]
+    valid = rng.uniform(size=shape) > 0.3
+    valid.reshape(-1, shape[-1])[1] = False
+    ssd.reshape(-1, shape[-1])[2, 5] = np.nan
+    return ssd, valid
+
+
 @pytest.mark.parametrize("shape", [(5, 16), (3, 4, 64)])
 def test_fuse_photometric_is_the_log_domain_update_in_one_pass(shape):
     # add_frame's paper path: p max(p, floor) exp(logits), renormalised, with the neutral factor for
@@ -237,11 +248,7 @@ def test_fuse_photometric_is_the_log_domain_update_in_one_pass(shape):
     # NaN SSD (counts as invalid), SSDs far apart (exp underflow), p at and below the floor.
     cfg = fj.FusionConfig()
     rng = np.random.default_rng(7)
-    ssd = rng.uniform(0, 40, shape).astype(np.float32)
-    ssd.reshape(-1, shape[-1])[0, :3] = [0.0, 900.0, 2000.0]
-    valid = rng.uniform(size=shape) > 0.3
-    valid.reshape(-1, shape[-1])[1] = False
-    ssd.reshape(-1, shape[-1])[2, 5] = np.nan
+    ssd, valid = _hard_ssd_case(rng, shape)
     p = np.array(jax.nn.softmax(jnp.asarray(rng.normal(scale=3, size=shape), jnp.float32), -1))
     p.reshape(-1, shape[-1])[3, :4] = [0.0, 1e-13, 1e-12, 1e-11]
     got = fj.fuse_photometric(p, ssd, valid, cfg)
@@ -268,12 +275,7 @@ def test_masked_photometric_logits_are_photometric_logits_up_to_a_per_ray_consta
     from fusion_jax._photometric import masked_photometric_logits, masked_ssd
 
     cfg = fj.FusionConfig()
-    rng = np.random.default_rng(3)
-    ssd = rng.uniform(0, 40, shape).astype(np.float32)
-    ssd.reshape(-1, shape[-1])[0, :3] = [0.0, 900.0, 2000.0]
-    valid = rng.uniform(size=shape) > 0.3
-    valid.reshape(-1, shape[-1])[1] = False
-    ssd.reshape(-1, shape[-1])[2, 5] = np.nan
+    ssd, valid = _hard_ssd_case(np.random.default_rng(3), shape)
     as_invalid = valid & ~np.isnan(ssd)
     got = np.asarray(masked_photometric_logits(masked_ssd(ssd, valid), cfg))
     want = np.asarray(fj.photometric_logits(np.nan_to_num(ssd), as_invalid, cfg))

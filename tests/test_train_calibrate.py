@@ -4,33 +4,19 @@ import dataclasses
 
 import numpy as np
 import pytest
-from _networks import random_variables
+from _networks import tiny_checkpoint
 
 from fusion_jax import FusionConfig
 from fusion_jax.data import load_tum, write_synthetic_sequence
-from fusion_jax.network import DepthPriorNet, PriorNetwork, load_checkpoint, save_checkpoint
+from fusion_jax.network import PriorNetwork, load_checkpoint
 from train.calibrate import boundary_offset
 
 
 @pytest.fixture(scope="module")
 def network_and_frames(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("calib")
-    model = DepthPriorNet(backbone="tiny", num_bins=16, bottleneck_features=16, decoder_features=(8, 8, 8))
-    v = random_variables(model, (1, 48, 64, 3))  # no compiled model.init: see _networks.py
-    meta = {
-        "backbone": "tiny",
-        "num_bins": 16,
-        "bottleneck_features": 16,
-        "decoder_features": [8, 8, 8],
-        "min_depth": 0.1,
-        "max_depth": 12.0,
-        "width": 64,
-        "height": 48,
-        "steps": 1,
-        "mean_bin_histogram": [1 / 16] * 16,
-        "validation": {},
-    }
-    path = save_checkpoint(tmp / "c.msgpack", v, meta)
+    # Random variables, no compiled model.init: see _networks.py.
+    path = tiny_checkpoint(tmp / "c.msgpack", steps=1, mean_bin_histogram=[1 / 16] * 16, validation={})
     cfg = FusionConfig(width=64, height=48, num_bins=16)
     frames = load_tum(write_synthetic_sequence(tmp / "seq", seed=3, num_frames=3), config=cfg).frames
     return path, frames

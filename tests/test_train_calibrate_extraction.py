@@ -6,11 +6,11 @@ import warnings
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _networks import random_variables
+from _networks import tiny_checkpoint
 from _scenes import Plane, look_pose
 
 import fusion_jax as fj
-from fusion_jax.network import DepthPriorNet, PriorNetwork, load_checkpoint, save_checkpoint
+from fusion_jax.network import PriorNetwork, load_checkpoint
 from train.calibrate_extraction import (
     Volume,
     candidates,
@@ -93,21 +93,7 @@ def test_the_fit_picks_the_best_eligible_rule_and_the_cheaper_of_a_tie(volumes):
 def test_the_rule_round_trips_through_the_checkpoint(tmp_path):
     """store_rule writes extraction + lambda_normal beside the rest of the metadata; PriorNetwork reads
     the solver back; a rule fitted at another lambda than the checkpoint's does not apply."""
-    model = DepthPriorNet(backbone="tiny", num_bins=16, bottleneck_features=16, decoder_features=(8, 8, 8))
-    v = random_variables(model, (1, 48, 64, 3))
-    meta = {
-        "backbone": "tiny",
-        "num_bins": 16,
-        "bottleneck_features": 16,
-        "decoder_features": [8, 8, 8],
-        "min_depth": 0.1,
-        "max_depth": 12.0,
-        "width": 64,
-        "height": 48,
-        "lambda_normal": 100.0,
-        "scale_adaptation": {"prior_std": 0.3},
-    }
-    path = save_checkpoint(tmp_path / "c.msgpack", v, meta)
+    path = tiny_checkpoint(tmp_path / "c.msgpack", lambda_normal=100.0, scale_adaptation={"prior_std": 0.3})
     plain = PriorNetwork.from_checkpoint(path)
     assert dataclasses.asdict(plain.extraction_solver) == dataclasses.asdict(fj.StencilNewton())
     rule = fj.StencilNewton(max_steps=8, early_stop=True)
