@@ -14,7 +14,8 @@ and ``solve(cost, depth0)`` minimises an ``ExtractionCost`` from ``depth0``.
   c_tv). The solver takes the regulariser's stencil exactly, estimates the KDE term's curvature per
   pixel by the secant of its gradient (clipped to [curvature_floor, 1] / sigma^2: the curvature
   (1 - Var_w[z]) / sigma^2 is at most 1 / sigma^2 and negative between separated modes) and solves
-  each Newton system with multigrid-preconditioned conjugate gradients: ~10 steps to convergence.
+  each Newton system with multigrid-preconditioned conjugate gradients (``make bench`` records its
+  steps to convergence).
 - ``HierarchicalLBFGS``: ``optimistix.LBFGS`` for comparison, in preconditioned variables
   d = d0 + D^-1/2 sum_l upsample_l(z_l), a Jacobi scaling (D = 1 / sigma^2 + diag(lambda H_reg)) of a
   hierarchical basis over an image pyramid (``_hierarchical.py``), then a short solve in depth itself.
@@ -266,9 +267,8 @@ class StencilNewton(AbstractExtractionSolver):
     ``momentum``: the largest heavy-ball weight beta added to each Newton step along the last accepted
     one (``StencilNewtonDescent``; 0: plain Newton). Where a region of pixels slides across a concave
     stretch of its KDE terms, held back by the regulariser, Newton's steps are each too short in the
-    same direction; momentum lengthens them. On the bench volume at lambda = 10 (the calibrated
-    setting) it reaches a 15 % lower cost in fewer steps, and on fr1/rpy keyframes it converges in
-    90-140 steps where plain Newton needs 130-210 (``python -m eval.solver_trace``). Without a
+    same direction; momentum lengthens them (``python -m eval.solver_trace`` prints a solve's steps
+    with and without it). Without a
     regulariser the pixels are independent and each takes its own line search (``_separable.py``).
 
     ``early_stop``: ``max_steps`` is a stopping rule fitted with lambda (``train.calibrate_extraction``
