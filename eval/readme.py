@@ -496,6 +496,7 @@ def render(results: Path) -> str:
         "scale_calibration.json",
         "ray_scaling.json",
         "extraction_calibration.json",
+        "throughput.json",
     }
     evals = [
         p
