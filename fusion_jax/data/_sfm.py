@@ -64,13 +64,20 @@ def run_sfm(
     )
     device = pycolmap.Device.cpu
     pycolmap.extract_features(database, image_dir, image_names=list(names), camera_mode=mode, device=device)
+    # The two-view verification's RANSAC draws a new seed on every run by default (random_seed -1): the
+    # inliers of each pair, hence the model, then differ from run to run (on 8 photos, once in a while a
+    # model whose pairs share no well-triangulated point). A fixed seed gives the same matches each run.
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = 0
     if matching == "sequential":
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = SEQUENTIAL_OVERLAP
         pairing.loop_detection = False  # needs a vocabulary tree file, which would be downloaded
-        pycolmap.match_sequential(database, pairing_options=pairing, device=device)
+        pycolmap.match_sequential(
+            database, pairing_options=pairing, verification_options=verification, device=device
+        )
     else:
-        pycolmap.match_exhaustive(database, device=device)
+        pycolmap.match_exhaustive(database, verification_options=verification, device=device)
     sparse = work / "sparse"
     shutil.rmtree(sparse, ignore_errors=True)
     sparse.mkdir()
