@@ -54,8 +54,9 @@ DEFAULT_MAX_STD = 0.1
 # The mesh's default: a voxel's fused std / depth <= this x --max-std. The TSDF averages the keyframes
 # (inverse-variance weights), so it can keep what one pixel's std would drop from the cloud. Chosen on the
 # HoloLens record (results/reconstruction_colmap.json mesh.by_fused_max_std, eval.colmap_reconstruction),
-# not on TUM: 0.2 keeps 0.1's precision with three times its recall; 0.3 adds a little F-score for a
-# lower precision and 2.7 times the triangles.
+# not on TUM, when it was made at lambda 10: 0.2 kept 0.1's precision with three times its recall; 0.3
+# added recall for a lower precision and more than twice the triangles (the record's sweep, rerun at the
+# shipped settings, has the current numbers).
 MESH_STD_FACTOR = 2.0
 FEW_POINTS = 0.01  # a cloud with fewer than this fraction of the keyframe pixels gets a warning
 GENERIC_FOLDERS = {"images", "image", "rgb", "color", "colour", "frames", "input", "imgs", "undistorted"}
