@@ -34,6 +34,8 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from .bench import TARGETS
 from .provenance import missing_provenance, provenance_text
 from .report import combined_table, tables_from_metrics
@@ -176,13 +178,34 @@ def bench_section(runs: list[tuple[str, dict]]) -> list[str]:
             f"- `{name}`: {provenance_lines(name + '.json', r)[0]} {r.get('resolution')}; "
             f"prior: {r.get('prior')}; calibrated settings: {r.get('calibrated_settings', '-')}"
         )
-    lines += ["", "| measure | " + " | ".join(n for n, _ in runs) + " |", "|---|" + "---|" * len(runs)]
+    # With 3 or more runs, the median of each measure beside them (and, for a target, whether it meets
+    # the target): the targets are judged on medians of runs, as timings vary with the machine's load.
+    median = len(runs) >= 3
+    names = [n for n, _ in runs] + (["median"] if median else [])
+    lines += ["", "| measure | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for key, label, unit in BENCH_ROWS:
         if key in TARGETS:
             label += f" (target <= {TARGETS[key]:g})"
         if any(key in r for _, r in runs):
-            lines.append(f"| {label} | " + " | ".join(_cell(r, key, unit) for _, r in runs) + " |")
+            cells = [_cell(r, key, unit) for _, r in runs]
+            if median:
+                cells.append(_median_cell(runs, key, unit))
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return lines + [""]
+
+
+def _median_cell(runs: list[tuple[str, dict]], key: str, unit: str) -> str:
+    """The median over the runs that have ``key`` as a number ('-' when none), with its target verdict."""
+    values = [
+        r[key] for _, r in runs if isinstance(r.get(key), (int, float)) and not isinstance(r[key], bool)
+    ]
+    if not values:
+        return "-"
+    m = float(np.median(values))
+    text = _num(m, unit)
+    if key in TARGETS:
+        text += ", met" if m <= TARGETS[key] else ", **missed**"
+    return text
 
 
 PRIOR_COLUMNS = ("l1_rel", "l1_rel_argmax", "l2_rel", "rmse", "nll", "scale")

@@ -38,3 +38,24 @@ def test_readme_generator_needs_its_markers(tmp_path, capsys):
     (tmp_path / "results").mkdir()
     assert main(["--readme", str(tmp_path / "README.md"), "--results", str(tmp_path / "results")]) == 2
     assert "lacks the markers" in capsys.readouterr().err
+
+
+def test_bench_median_column_judges_the_target_on_the_median():
+    from eval.provenance import provenance
+    from eval.readme import bench_section
+
+    key = "photometric_vs_homography_sweep"  # target <= 0.25
+    runs = [
+        (f"bench_run{i}", {**provenance("python -m eval.bench"), key: v})
+        for i, v in enumerate([0.2, 0.3, 0.4], start=1)
+    ]
+    for _, r in runs:
+        r["targets"] = {key: {"max": 0.25, "value": r[key], "met": r[key] <= 0.25}}
+    lines = bench_section(runs)
+    header = next(line for line in lines if line.startswith("| measure"))
+    assert header.endswith("| median |")
+    row = next(line for line in lines if line.startswith("| photometric update / warpPerspective"))
+    assert row.endswith("| 0.300, **missed** |")  # the median 0.3 misses, though run 1 met it
+    assert "| 0.200, met |" in row
+    two = next(line for line in bench_section(runs[:2]) if line.startswith("| measure"))
+    assert "median" not in two
