@@ -52,7 +52,11 @@ def sfm_run(hololens_photos, tmp_path_factory):
     """The command with no poses: SfM, covisibility views, mesh, recording (the uniform prior at 64x48 is
     uncertain: a lenient --max-std keeps enough pixels for the cloud and mesh)."""
     out = tmp_path_factory.mktemp("sfm") / "out"
-    rc = main(["reconstruct", str(hololens_photos), "--max-std", "0.5", "--out", str(out), *FAST])
+    # A lenient mesh threshold too: at 64x48 with the uniform prior the fused confidence is near the
+    # default's 0.5, and SfM's multi-threaded mapping gives a slightly different model on each machine
+    # (one CI run's mesh had no voxel above 0.5).
+    argv = ["reconstruct", str(hololens_photos), "--max-std", "0.5", "--mesh-min-confidence", "0.3"]
+    rc = main([*argv, "--out", str(out), *FAST])
     assert rc == 0
     return out
 
