@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -80,7 +79,7 @@ def reconstruct_runs(sequence: Path, work: Path, env: dict) -> dict:
         if proc.returncode != 0:
             _fail(f"fusion-jax reconstruct ({run})", proc)
         summary = json.loads((out / "summary.json").read_text())
-        frames = int(summary.get("frames", len(images)))
+        frames = int(summary["frames"])
         runs[run] = {
             "wall_time_s": round(wall, 2),
             "frames": frames,
@@ -145,10 +144,9 @@ def main(argv=None) -> int:
         work = Path(tmp)
 
         def fresh_env(name: str) -> dict:
-            cache = work / f"cache_{name}"
-            shutil.rmtree(cache, ignore_errors=True)
+            """The environment with a cache folder of its own, not yet created (cold), in ``work``."""
             env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
-            return dict(env, FUSION_JAX_CACHE_DIR=str(cache), FUSION_JAX_CACHE="1")
+            return dict(env, FUSION_JAX_CACHE_DIR=str(work / f"cache_{name}"), FUSION_JAX_CACHE="1")
 
         record["reconstruct"] = reconstruct_runs(sequence, work, fresh_env("reconstruct"))
         if not args.skip_eval:

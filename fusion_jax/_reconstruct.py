@@ -68,10 +68,10 @@ class KeyframeDepth:
     std: Float[np.ndarray, "H W"]
     converged: bool
     frames_fused: int
-    references: tuple[int, ...] = ()
+    references: tuple[int, ...] = ()  # the frames fused, with ``views``; () for the sequential policy
     # Why the extraction stopped (``stop_reason``): "budget" is the fitted stopping rule's stop (the
     # model's ``solver``), not a failure to converge.
-    stop_reason: str = "converged"  # the frames fused, with ``views``; () for the sequential policy
+    stop_reason: str = "converged"
     # The prior's scale the keyframe's frames estimated (depth = scale x the network's; 1 with
     # ``FixedScale``) and the posterior std of its log: where the poses are not in metres, 1 / scale
     # estimates metres per pose unit.
