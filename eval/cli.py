@@ -120,6 +120,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-download", action="store_true", help="never download a missing TUM sequence")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
+        "--no-figures",
+        action="store_true",
+        help="write tables.md and metrics.json only, no PNG figures (matplotlib takes seconds per "
+        "sequence: for batches of sequences)",
+    )
+    p.add_argument(
         "--record",
         action="store_true",
         help="also write the summary OUT/<sequence>.json that `make readme` renders (the committed results)",
@@ -246,7 +252,7 @@ def _run(args, out_root: Path, argv=None) -> int:
     result.dropped = dict(sequence.dropped)
     result.command = shlex.join(["python", "-m", "eval", *(sys.argv[1:] if argv is None else argv)])
     result.machine = machine_record()
-    out = write_report(result, name, config, out_root / _safe_name(args))
+    out = write_report(result, name, config, out_root / _safe_name(args), figures=not args.no_figures)
     if args.record:  # the summary the README's results are made from (results/<name>.json, committed)
         with atomic_file(out_root / f"{_safe_name(args)}.json") as tmp:
             tmp.write_text((out / "metrics.json").read_text())

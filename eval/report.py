@@ -408,14 +408,17 @@ def _sparsification_figure(result: EvaluationResult, path: Path):
     plt.close(fig)
 
 
-def write_report(result: EvaluationResult, sequence: str, config: fj.FusionConfig, out_dir: Path) -> Path:
-    """Write tables.md, metrics.json and the figures into ``out_dir`` atomically (``atomic_dir``)."""
+def write_report(
+    result: EvaluationResult, sequence: str, config: fj.FusionConfig, out_dir: Path, *, figures: bool = True
+) -> Path:
+    """Write tables.md, metrics.json and (``figures``) the figures into ``out_dir`` atomically
+    (``atomic_dir``)."""
     out_dir = Path(out_dir)
     with atomic_dir(out_dir) as tmp:
         (tmp / "tables.md").write_text(markdown_tables(result, sequence) + "\n")
         metrics = json.dumps(metrics_json(result, sequence), indent=1, allow_nan=False)
         (tmp / "metrics.json").write_text(metrics + "\n")
-        if result.keyframes:
+        if figures and result.keyframes:
             picks = sorted({0, len(result.keyframes) // 2, len(result.keyframes) - 1})
             for j in picks:
                 _depth_figure(result, j, tmp / f"depth_keyframe{j:02d}.png")

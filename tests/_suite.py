@@ -4,10 +4,26 @@ import contextlib
 import os
 import signal
 
+# XLA:CPU's elemental emitter instead of the MLIR fusion emitters: compiles small programs in about half
+# the time (conftest.py sets it for the suite).
+SUITE_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
 
 def user_env(**extra: str) -> dict[str, str]:
     """The environment for an end-to-end CLI run: the suite's, with the compiler as users have it."""
     env = {k: v for k, v in os.environ.items() if k != "JAX_DISABLE_MOST_OPTIMIZATIONS"}
+    flags = env.pop("XLA_FLAGS", "").replace(SUITE_XLA_FLAG, "").strip()
+    if flags:
+        env["XLA_FLAGS"] = flags
+    env.update(extra)
+    return env
+
+
+def suite_env(xla_flags: str = "", **extra: str) -> dict[str, str]:
+    """The suite's environment for a child process, its ``XLA_FLAGS`` extended (not replaced) by
+    ``xla_flags``."""
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {xla_flags}".strip()
     env.update(extra)
     return env
 

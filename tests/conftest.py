@@ -8,6 +8,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
+from _suite import SUITE_XLA_FLAG  # noqa: E402
+
 # The real data: ../shared/data beside the repository, or FUSION_SHARED_DATA (.ci/run sets it when it
 # runs the suite in a fresh clone elsewhere). A fresh user machine has neither: those tests skip.
 SHARED_DATA = Path(
@@ -19,10 +21,13 @@ SHARED_DATA = Path(
 # - one persistent compilation cache for the whole run, shared by the xdist workers and the CLI
 #   subprocesses (which compile the same programs again), created empty and removed at the end, so
 #   nothing outside the repository and ../shared is read;
-# - XLA's optimisation passes off (JAX's own `jax_disable_most_optimizations`): they change speed and
-#   float rounding, not what a program computes. The end-to-end CLI runs (`user_env()`) keep the
-#   default compiler, as users run it.
-# A variable already set by whoever runs pytest wins.
+# - XLA's optimisation passes off (JAX's own `jax_disable_most_optimizations`) and XLA:CPU's older
+#   elemental code generator instead of its MLIR fusion emitters (`SUITE_XLA_FLAG`): both change speed
+#   and float rounding, not what a program computes. The suite compiles some 1200 small programs per
+#   module (each eager jnp call on a new shape is one): the flag halves the cost of each, from about 50 to
+#   28 ms on a 2-core AMD EPYC. The end-to-end CLI runs (`user_env()`) keep the default compiler, as
+#   users run it.
+# A variable already set by whoever runs pytest wins (the XLA flag is added to XLA_FLAGS).
 _SUITE_ENV = {"JAX_DISABLE_MOST_OPTIMIZATIONS": "1", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
 
 
@@ -35,6 +40,9 @@ def pytest_configure(config):
         os.environ["JAX_COMPILATION_CACHE_DIR"] = cache
     for key, value in _SUITE_ENV.items():
         os.environ.setdefault(key, value)
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_use_fusion_emitters" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {SUITE_XLA_FLAG}".strip()
     # jax may already be imported (a plugin): its config reads the environment only once.
     import jax
 

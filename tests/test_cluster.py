@@ -44,7 +44,8 @@ def test_eval_sequences_on_ray_equal_the_sequential_run(sequences, tmp_path, cap
     ray = pytest.importorskip("ray", reason="the [cluster] extra (Ray) is not installed")
     a, b = sequences
     missing = tmp_path / "no_such_sequence"
-    common = ["--prior", "uniform", "--resolution", "64x48", "--no-progress"]
+    # No figures: matplotlib's seconds per sequence are the end-to-end eval test's to check.
+    common = ["--prior", "uniform", "--resolution", "64x48", "--no-progress", "--no-figures"]
     paths = f"{a},{missing},{b}"
 
     # One after another in this process: the missing folder fails, the two others are evaluated.
@@ -74,6 +75,7 @@ def test_eval_sequences_on_ray_equal_the_sequential_run(sequences, tmp_path, cap
         ours, theirs = _scores(tmp_path / "ray" / name), _scores(tmp_path / "seq" / name)
         assert ours == theirs and ours["keyframes"] >= 1
         assert (tmp_path / "ray" / name / "tables.md").is_file()
+        assert not list((tmp_path / "ray" / name).glob("*.png"))  # --no-figures
     assert not (tmp_path / "ray" / missing.name).exists()
     assert sorted(p.name for p in (tmp_path / "ray").iterdir()) == ["combined.md", "tiny11", "tiny12"]
 

@@ -73,8 +73,13 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
     )
     stale = out / f".tiny.tmp-{int(dead.stdout)}-abc123"
     stale.mkdir(parents=True)
-    # The compiler as users have it (conftest turns XLA's optimisations off for the unit tests).
-    r = run_cli("--path", str(seq), "--out", str(out), "--no-progress", "--record", env=user_env())
+    # The compiler as users have it (conftest turns XLA's optimisations off for the unit tests), at half
+    # the paper's resolution: the same code at a quarter of the pixels (39 s against 63 s at 256x192,
+    # alone on a 2-core AMD EPYC).
+    r = run_cli(
+        "--path", str(seq), "--out", str(out), "--no-progress", "--resolution", "128x96", "--record",
+        env=user_env(),
+    )  # fmt: skip
     assert r.returncode == 0, r.stderr[-2000:]
     folder = out / "tiny"
     assert f"results in {folder}/" in r.stdout

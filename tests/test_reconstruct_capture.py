@@ -250,6 +250,34 @@ def test_mesh_weights_pull_the_surface_to_the_confident_keyframe():
     assert len(tri) == 0
 
 
+def test_mesh_grid_grows_past_its_initial_capacity():
+    """The voxel-block hash map starts small (``BLOCK_COUNT``) and grows as the keyframes activate blocks:
+    a grid started with room for 4 blocks gives the same mesh as the default start."""
+    from fusion_jax.data._mesh import BLOCK_COUNT, tsdf_mesh
+
+    k = fj.Intrinsics(50.0, 50.0, 31.5, 23.5)
+    yy, xx = np.mgrid[0:48, 0:64]
+    depths = [2.0 + 0.2 * np.sin(xx / 9.0 + i) + 0.1 * np.cos(yy / 7.0) for i in range(3)]
+    poses = [np.eye(4) for _ in depths]
+    for i, p in enumerate(poses):
+        p[0, 3] = 0.05 * i
+    colours = [np.full((48, 64, 3), 0.1 + 0.3 * i) for i in range(3)]
+    weights = [np.full((48, 64), 10.0) for _ in depths]
+    args = (depths, colours, weights, poses, [k] * 3)
+    small = tsdf_mesh(*args, min_weight=1.0, voxel_size=0.03, max_depth=10.0, block_count=4)
+    default = tsdf_mesh(*args, min_weight=1.0, voxel_size=0.03, max_depth=10.0)
+    assert BLOCK_COUNT > 4 and len(small[1]) > 1000
+
+    def canonical(mesh):
+        """The triangles as rows of their corners' coordinates and colours, in a fixed order (the block
+        order of the hash map numbers the vertices)."""
+        v, tri, c, _ = mesh
+        rows = np.concatenate([v[tri].reshape(len(tri), 9), c[tri].reshape(len(tri), 9)], axis=1)
+        return rows[np.lexsort(rows.T[::-1])]
+
+    np.testing.assert_array_equal(canonical(small), canonical(default))
+
+
 def test_mesh_confidence_outside_0_1_is_one_line(hololens_photos, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:  # argparse's error, one line
         run([str(hololens_photos), "--mesh-min-confidence", "1.5", "--out", str(tmp_path / "o")], capsys)

@@ -11,7 +11,7 @@ import jax
 import numpy as np
 import pytest
 from _networks import random_variables
-from _suite import sigint_for_children
+from _suite import sigint_for_children, suite_env
 
 from fusion_jax import FusionConfig
 from fusion_jax.network import PriorNetwork, load_checkpoint, save_checkpoint
@@ -138,7 +138,7 @@ SHARDING_SCRIPT = textwrap.dedent(
 
 @pytest.mark.slow
 def test_data_parallel_loss_equals_single_device(tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = suite_env(xla_flags="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "tests"), env.get("PYTHONPATH", "")])
     code = f"SYNTH = {str(tmp_path)!r}\n" + SHARDING_SCRIPT
     r = subprocess.run(

@@ -32,7 +32,10 @@ from ._frame import DataError
 VOXELS_PER_DEPTH = 128
 TRUNCATION_VOXELS = 4
 BLOCK_RESOLUTION = 16
-BLOCK_COUNT = 40000  # hash-map capacity in 16^3-voxel blocks (Open3D grows it when needed)
+# The hash map's initial capacity in 16^3-voxel blocks. Open3D grows it when an activation needs more
+# (a test checks that the mesh is the same), and allocates every block's voxels up front: 40000 blocks
+# were 3.3 GB and 3.3 s of a mesh's time on a 2-core AMD EPYC, 1024 are 84 MB and 0.08 s.
+BLOCK_COUNT = 1024
 BLOCKS_PER_PASS = 1024  # voxels projected at once: 1024 blocks x 4096 voxels (bounded memory)
 
 
@@ -86,11 +89,13 @@ def tsdf_mesh(
     min_weight: float,
     voxel_size: float | None = None,
     max_depth: float,
+    block_count: int = BLOCK_COUNT,
 ):
     """(vertices (V, 3) float64, triangles (T, 3) int32, vertex colours (V, 3) float64 in [0, 1], voxel size)
     of the keyframes' depth maps (metres or model units), each with its per-pixel weights (0: not
     integrated; a boolean mask is weight 1), camera-to-world pose and intrinsics; the surface where the
-    voxels' accumulated weight is >= ``min_weight``."""
+    voxels' accumulated weight is >= ``min_weight``. ``block_count``: the voxel-block hash map's initial
+    capacity (it grows as needed)."""
     o3d = _open3d()
     o3c = o3d.core
     weights = [np.asarray(w, np.float64) for w in weights]
@@ -105,7 +110,7 @@ def tsdf_mesh(
         attr_channels=((1), (1), (3)),
         voxel_size=voxel,
         block_resolution=BLOCK_RESOLUTION,
-        block_count=BLOCK_COUNT,
+        block_count=block_count,
         device=o3c.Device("CPU:0"),
     )
     trunc = TRUNCATION_VOXELS * voxel
