@@ -71,19 +71,20 @@ def _two_processes(tmp_path: Path, *extra: str) -> list[str]:
 
 
 @pytest.mark.slow
-def test_two_processes_train_and_resume_like_one(tmp_path):
-    # One process: 2 steps of the global batch of 2. Two processes (one example each): stopped after
-    # step 1 (as if killed), then resumed from their orbax checkpoint to step 2.
-    env = {k: v for k, v in os.environ.items() if k not in ENV_VARS}
-    one = subprocess.Popen(
-        _command(tmp_path / "one_run", "one"), cwd=ROOT, env=env, stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+def test_two_processes_train_and_resume_like_one(tmp_path, monkeypatch, capsys):
+    # Two processes (one example each): stopped after step 1 (as if killed), then resumed from their
+    # orbax checkpoint to step 2. One process: 2 steps of the global batch of 2, run here (the same
+    # command line and compiler settings; a fifth process would only add its start-up).
     first = _two_processes(tmp_path, "--stop-at", "1")
     assert [json.loads(o.strip().splitlines()[-1])["step"] for o in first] == [1, 1]
     assert sorted(p.name for p in (tmp_path / "two" / "ckpt").iterdir()) == ["1"]
     resumed = _two_processes(tmp_path, "--resume")
-    (single,) = _finish([one])
+    for var in ENV_VARS:
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.chdir(ROOT)
+    capsys.readouterr()
+    assert main(_command(tmp_path / "one_run", "one")[3:]) == 0
+    single = capsys.readouterr().out
 
     # Process 0 exports and logs; process 1 only reports.
     summaries = [json.loads(o.strip().splitlines()[-1]) for o in resumed]
