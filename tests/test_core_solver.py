@@ -32,7 +32,7 @@ def random_stencil(shape, seed=0, coupling=1.0):
 @pytest.mark.parametrize("shape", SHAPES)
 def test_stencil_is_a_symmetric_matrix(shape):
     s = random_stencil(shape)
-    m = np.asarray(s.as_matrix())
+    m = np.asarray(jax.jit(fj.Stencil.as_matrix)(s))
     np.testing.assert_allclose(m, m.T, atol=1e-6)
     v = np.random.default_rng(1).normal(size=shape).astype(np.float32)
     np.testing.assert_allclose(np.asarray(s.mv(jnp.asarray(v))).ravel(), m @ v.ravel(), rtol=1e-5, atol=1e-5)
@@ -60,7 +60,7 @@ def test_multigrid_v_cycle_is_symmetric_positive_definite():
     s = random_stencil((24, 32), seed=3)
     mg = fj.Multigrid(s)
     assert len(mg.levels) > 1
-    m = np.asarray(jax.vmap(lambda e: mg.mv(e.reshape(24, 32)).ravel())(jnp.eye(24 * 32)))
+    m = np.asarray(jax.jit(jax.vmap(lambda e: mg.mv(e.reshape(24, 32)).ravel()))(jnp.eye(24 * 32)))
     np.testing.assert_allclose(m, m.T, atol=1e-4 * np.abs(m).max())
     assert np.linalg.eigvalsh(0.5 * (m + m.T)).min() > 0
 
@@ -114,8 +114,9 @@ def test_normal_cost_hessian_matches_autodiff():
     boundaries = jnp.asarray(rng.uniform(size=(h, w)), jnp.float32)
     rays = intrinsics_for(w, h).rays(h, w)
     regulariser = fj.NormalRegulariser(normals, boundaries, weight=1.0)
+    # Op by op: see test_prepared_normal_term_is_the_normal_term on jit-compiled dense Hessians.
     dense = jax.hessian(lambda d: regulariser.unweighted_cost(d.reshape(h, w), rays))(jnp.ones(h * w))
-    stencil = regulariser.unweighted_hessian(rays).as_matrix()
+    stencil = jax.jit(lambda: regulariser.unweighted_hessian(rays).as_matrix())()
     np.testing.assert_allclose(np.asarray(stencil), np.asarray(dense), rtol=1e-4, atol=1e-4)
 
 
@@ -129,7 +130,7 @@ def test_tv_majoriser_is_tangent_and_above_the_cost():
         delta = jnp.asarray(rng.normal(size=d.shape) * scale, jnp.float32)
         bound = tv.cost(d, None) + jnp.sum(g * delta) + 0.5 * jnp.sum(delta * s.mv(delta))
         assert float(tv.cost(d + delta, None)) <= float(bound) + 1e-4
-    assert np.linalg.eigvalsh(np.asarray(s.as_matrix())).min() > -1e-3
+    assert np.linalg.eigvalsh(np.asarray(jax.jit(fj.Stencil.as_matrix)(s))).min() > -1e-3
 
 
 def test_kde_curvature_matches_autodiff_and_is_bounded():
@@ -138,9 +139,9 @@ def test_kde_curvature_matches_autodiff_and_is_bounded():
     p = jax.nn.softmax(jnp.asarray(rng.normal(size=(3, 4, 16)) * 2, jnp.float32), -1)
     d = jnp.asarray(rng.uniform(0.6, 3.5, (3, 4)), jnp.float32)
     log_p = jnp.log(p)
-    second = jax.vmap(jax.vmap(jax.grad(jax.grad(lambda lp, x: -fj.kde_log_pdf(jnp.exp(lp), x, cfg), 1), 1)))(
-        log_p, d
-    )
+    second = jax.jit(
+        jax.vmap(jax.vmap(jax.grad(jax.grad(lambda lp, x: -fj.kde_log_pdf(jnp.exp(lp), x, cfg), 1), 1)))
+    )(log_p, d)
     curvature = fj.kde_neg_log_pdf_curvature(log_p, d, cfg)
     np.testing.assert_allclose(np.asarray(curvature), np.asarray(second), rtol=1e-3, atol=1e-2)
     assert float(curvature.max()) <= 1.0 / cfg.kde_sigma**2 + 1e-3
@@ -236,7 +237,7 @@ def test_separable_extraction_ends_each_pixel_at_a_local_minimum_below_its_start
     # Per pixel, not just in sum: no pixel pays for another (there is no coupling to trade against).
     assert bool(jnp.all(log_p >= fj.kde_log_pdf(probabilities, start, cfg) - 1e-5))
     inside = (e.depth > cfg.min_depth) & (e.depth < cfg.max_depth)
-    slope = jax.vmap(jax.vmap(jax.grad(lambda p, d: fj.kde_log_pdf(p, d, cfg), argnums=1)))(
+    slope = jax.jit(jax.vmap(jax.vmap(jax.grad(lambda p, d: fj.kde_log_pdf(p, d, cfg), argnums=1))))(
         probabilities, e.depth
     )
     assert float(jnp.abs(jnp.where(inside, slope, 0.0)).max()) < 1e-2
@@ -290,16 +291,21 @@ def test_kde_log_pdf_and_its_slope_match_the_direct_sum_everywhere(probability_f
         z = (d - fj.bin_depths(cfg)) / cfg.kde_sigma
         return jax.nn.logsumexp(lp - 0.5 * z * z) - jnp.log(cfg.kde_sigma * jnp.sqrt(2 * jnp.pi))
 
-    fast = jax.vmap(lambda lp, d: kde_log_pdf_from_log(lp, d, cfg))
-    want = jax.vmap(direct)(log_p, depth)
+    # Each side compiled whole (jax.jit): op by op, every vmapped primitive is its own compilation.
+    fast = jax.jit(jax.vmap(lambda lp, d: kde_log_pdf_from_log(lp, d, cfg)))
+    want = jax.jit(jax.vmap(direct))(log_p, depth)
     np.testing.assert_allclose(fast(log_p, depth), want, rtol=1e-5, atol=1e-4)
-    slope = jax.vmap(jax.grad(lambda lp, d: kde_log_pdf_from_log(lp, d, cfg), argnums=1))(log_p, depth)
-    want_slope = jax.vmap(jax.grad(direct, argnums=1))(log_p, depth)
+    slope = jax.jit(jax.vmap(jax.grad(lambda lp, d: kde_log_pdf_from_log(lp, d, cfg), argnums=1)))(
+        log_p, depth
+    )
+    want_slope = jax.jit(jax.vmap(jax.grad(direct, argnums=1)))(log_p, depth)
     # The slope -(d s - t) / (s sigma^2) from two sums: float32 cancellation of ~1e-7 d / sigma^2.
     np.testing.assert_allclose(slope, want_slope, rtol=1e-4, atol=1e-3)  # measured: 8e-5 at most
     # And w.r.t. log p (the derivative of the optimum in the volume goes through it).
-    dlp = jax.grad(lambda lp: jnp.sum(jax.vmap(lambda a, d: kde_log_pdf_from_log(a, d, cfg))(lp, depth)))
-    want_dlp = jax.grad(lambda lp: jnp.sum(jax.vmap(direct)(lp, depth)))
+    dlp = jax.jit(
+        jax.grad(lambda lp: jnp.sum(jax.vmap(lambda a, d: kde_log_pdf_from_log(a, d, cfg))(lp, depth)))
+    )
+    want_dlp = jax.jit(jax.grad(lambda lp: jnp.sum(jax.vmap(direct)(lp, depth))))
     np.testing.assert_allclose(dlp(log_p), want_dlp(log_p), rtol=1e-4, atol=1e-6)
 
 
@@ -326,21 +332,33 @@ def test_prepared_normal_term_is_the_normal_term(shape):
     depth = jnp.asarray(rng.uniform(0.5, 3.0, (h, w)), jnp.float32)
     regulariser = fj.NormalRegulariser(normals, boundaries, weight=37.0)
     prepared = regulariser.prepare(rays)
-    want_cost = _paper_normal_cost(depth, normals, boundaries, rays, 37.0)
-    want_grad = jax.grad(_paper_normal_cost)(depth, normals, boundaries, rays, 37.0)
-    for term, r in ((prepared, None), (regulariser, rays)):
-        np.testing.assert_allclose(term.cost(depth, r), want_cost, rtol=1e-5)
-        np.testing.assert_allclose(term.gradient(depth, r), want_grad, rtol=1e-4, atol=1e-4)
-        np.testing.assert_allclose(jax.grad(term.cost)(depth, r), want_grad, rtol=1e-4, atol=1e-4)
-        dense = jax.hessian(lambda d: _paper_normal_cost(d.reshape(h, w), normals, boundaries, rays, 37.0))(
-            depth.ravel()
-        )
-        np.testing.assert_allclose(term.hessian(depth, r).as_matrix(), dense, rtol=1e-4, atol=1e-3)
-    # Its derivative in the normals and the weight flows through the precomputation.
-    g = jax.grad(
-        lambda n, lam: fj.NormalRegulariser(n, boundaries, weight=lam).prepare(rays).cost(depth, None),
-        argnums=(0, 1),
+    # Each side compiled whole (jax.jit): run op by op, every new shape is one more small compilation.
+    want_cost = jax.jit(_paper_normal_cost)(depth, normals, boundaries, rays, 37.0)
+    want_grad = jax.jit(jax.grad(_paper_normal_cost))(depth, normals, boundaries, rays, 37.0)
+    # The dense Hessian op by op, not under jax.jit: with jax 0.10.2 on XLA:CPU (any compiler setting)
+    # the jit-compiled Hessian of this cost is wrong (asymmetric, entries far outside the stencil that
+    # finite differences of the gradient put at 0), while single Hessian-vector products agree.
+    dense = jax.hessian(lambda d: _paper_normal_cost(d.reshape(h, w), normals, boundaries, rays, 37.0))(
+        depth.ravel()
     )
-    want = jax.grad(lambda n, lam: _paper_normal_cost(depth, n, boundaries, rays, lam), argnums=(0, 1))
+    for term, r in ((prepared, None), (regulariser, rays)):
+        got = jax.jit(
+            lambda d, r, t=term: (t.cost(d, r), t.gradient(d, r), jax.grad(t.cost)(d, r), t.hessian(d, r))
+        )(depth, r)
+        cost, gradient, autodiff, hessian = got
+        np.testing.assert_allclose(cost, want_cost, rtol=1e-5)
+        np.testing.assert_allclose(gradient, want_grad, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(autodiff, want_grad, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(jax.jit(fj.Stencil.as_matrix)(hessian), dense, rtol=1e-4, atol=1e-3)
+    # Its derivative in the normals and the weight flows through the precomputation.
+    g = jax.jit(
+        jax.grad(
+            lambda n, lam: fj.NormalRegulariser(n, boundaries, weight=lam).prepare(rays).cost(depth, None),
+            argnums=(0, 1),
+        )
+    )
+    want = jax.jit(
+        jax.grad(lambda n, lam: _paper_normal_cost(depth, n, boundaries, rays, lam), argnums=(0, 1))
+    )
     for x, y in zip(g(normals, 37.0), want(normals, 37.0), strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-4)

@@ -11,6 +11,7 @@ range and resolution, the training data and steps, the training set's mean bin h
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 from pathlib import Path
@@ -121,24 +122,39 @@ def load_checkpoint(path: str | os.PathLike, *, expected: dict | None = None) ->
     return Checkpoint(variables=variables, metadata=meta)
 
 
-def _check_shapes(path: Path, meta: dict, variables: dict) -> None:
+@functools.lru_cache(maxsize=16)
+def _architecture_shapes(
+    backbone: str, num_bins: int, bottleneck: int, decoder: tuple[int, ...], h: int, w: int
+) -> dict[str, dict[str, tuple[int, ...]]]:
+    """The parameter shapes per collection of an architecture: ``model.init`` traced by ``eval_shape``.
+    Cached: tracing the network takes seconds (3.6 s for EfficientNet-Lite0 on a 2-core AMD EPYC), and a
+    process loads the same architecture again and again (each sequence of ``python -m eval``, tests)."""
     import jax.numpy as jnp
 
     from ._model import DepthPriorNet
 
     model = DepthPriorNet(
-        backbone=meta["backbone"],
-        num_bins=int(meta["num_bins"]),
-        bottleneck_features=int(meta["bottleneck_features"]),
-        decoder_features=tuple(int(f) for f in meta["decoder_features"]),
+        backbone=backbone, num_bins=num_bins, bottleneck_features=bottleneck, decoder_features=decoder
     )
+    want = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), jnp.zeros((1, h, w, 3))))
+    return {coll: _shapes(dict(want.get(coll, {}))) for coll in ("params", "batch_stats")}
+
+
+def _check_shapes(path: Path, meta: dict, variables: dict) -> None:
     h, w = int(meta.get("height", 64)), int(meta.get("width", 64))
     try:
-        want = jax.eval_shape(lambda: model.init(jax.random.PRNGKey(0), jnp.zeros((1, h, w, 3))))
+        want = _architecture_shapes(
+            meta["backbone"],
+            int(meta["num_bins"]),
+            int(meta["bottleneck_features"]),
+            tuple(int(f) for f in meta["decoder_features"]),
+            h,
+            w,
+        )
     except ValueError as e:
         raise CheckpointError(f"{path}: {e}") from None
     for coll in ("params", "batch_stats"):
-        ws, hs = _shapes(dict(want.get(coll, {}))), _shapes(variables[coll])
+        ws, hs = want[coll], _shapes(variables[coll])
         for key in sorted(set(ws) | set(hs)):
             if key not in hs:
                 raise CheckpointError(f"{path}: {coll} {key} missing from file")
