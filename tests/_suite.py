@@ -40,3 +40,18 @@ def sigint_for_children():
         yield
     finally:
         signal.signal(signal.SIGINT, old)
+
+
+@contextlib.contextmanager
+def optimised_compiler():
+    """XLA's optimisation passes back on inside this block (the suite turns them off, conftest.py): for
+    one compiled program run many times, where their compile time is repaid (a calibration fit's Adam
+    step: 1 ms instead of 59 ms, for 4 s of compile instead of 1.5 s)."""
+    import jax
+
+    old = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", False)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", old)

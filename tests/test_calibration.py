@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import jaxlie
 import numpy as np
 import pytest
+from _suite import optimised_compiler
 
 import fusion_jax as fj
 from train.calibrate_fusion import Samples, fit_calibration, nll_summary
@@ -146,15 +147,16 @@ def test_fit_recovers_known_values(true, n, seed):
     free = tuple(k for k, v in true.to_dict().items() if v != fj.FusionCalibration().to_dict()[k])
     samples = _synthetic_samples(true, n=n, seed=seed)
     # Only the last fused volume's NLL is the likelihood of these GT draws: fit it alone.
-    fitted, history = fit_calibration(
-        samples,
-        CONFIG,
-        free,
-        steps=150,
-        learning_rate=0.1,
-        loss_weights=(0.0, 0.0, 0.0),
-        last_fused_weight=1.0,
-    )
+    with optimised_compiler():  # 150 runs of one compiled step
+        fitted, history = fit_calibration(
+            samples,
+            CONFIG,
+            free,
+            steps=150,
+            learning_rate=0.1,
+            loss_weights=(0.0, 0.0, 0.0),
+            last_fused_weight=1.0,
+        )
     assert history[-1] < history[0]
     for k in free:
         tolerance = 0.25 if k == "parallax_scale" else 0.15
