@@ -23,8 +23,8 @@ SHARED_DATA = Path(
 #   nothing outside the repository and ../shared is read;
 # - XLA's optimisation passes off (JAX's own `jax_disable_most_optimizations`) and XLA:CPU's older
 #   elemental code generator instead of its MLIR fusion emitters (`SUITE_XLA_FLAG`): both change speed
-#   and float rounding, not what a program computes. The suite compiles some 1200 small programs per
-#   module (each eager jnp call on a new shape is one): the flag halves the cost of each, from about 50 to
+#   and float rounding, not what a program computes. test_core_solver.py alone compiled some 1200 small
+#   programs (each eager jnp call on a new shape is one): the flag cut the cost of each from about 50 to
 #   28 ms on a 2-core AMD EPYC. The end-to-end CLI runs (`user_env()`) keep the default compiler, as
 #   users run it.
 # A variable already set by whoever runs pytest wins (the XLA flag is added to XLA_FLAGS).
@@ -41,7 +41,7 @@ def pytest_configure(config):
     for key, value in _SUITE_ENV.items():
         os.environ.setdefault(key, value)
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_use_fusion_emitters" not in flags:
+    if SUITE_XLA_FLAG.split("=")[0] not in flags:  # a value set by whoever runs pytest wins
         os.environ["XLA_FLAGS"] = f"{flags} {SUITE_XLA_FLAG}".strip()
     # jax may already be imported (a plugin): its config reads the environment only once.
     import jax

@@ -25,15 +25,20 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _command(tmp_path: Path, workdir: str, *extra: str) -> list[str]:
+def _arguments(tmp_path: Path, workdir: str, *extra: str) -> list[str]:
+    """``python -m train``'s arguments of one run (a tiny network, 2 steps of a batch of 2)."""
     return [
-        sys.executable, "-m", "train", "--data", "synthetic:1", "--synthetic-dir", str(tmp_path / "synth"),
+        "--data", "synthetic:1", "--synthetic-dir", str(tmp_path / "synth"),
         "--synthetic-frames", "4", "--backbone", "tiny", "--bottleneck-features", "8", "--decoder-features",
         "8,8,8", "--width", "32", "--height", "24", "--num-bins", "16", "--pretrained", "none",
         "--steps", "2", "--batch-size", "2", "--lr", "1e-2", "--warmup-steps", "1", "--val-every", "100000",
         "--log-every", "1", "--no-progress", "--workdir", str(tmp_path / workdir),
         "--export", str(tmp_path / f"{workdir}.msgpack"), *extra,
     ]  # fmt: skip
+
+
+def _command(tmp_path: Path, workdir: str, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "train", *_arguments(tmp_path, workdir, *extra)]
 
 
 def _finish(procs: list[subprocess.Popen]) -> list[str]:
@@ -83,7 +88,7 @@ def test_two_processes_train_and_resume_like_one(tmp_path, monkeypatch, capsys):
         monkeypatch.delenv(var, raising=False)
     monkeypatch.chdir(ROOT)
     capsys.readouterr()
-    assert main(_command(tmp_path / "one_run", "one")[3:]) == 0
+    assert main(_arguments(tmp_path / "one_run", "one")) == 0
     single = capsys.readouterr().out
 
     # Process 0 exports and logs; process 1 only reports.
