@@ -1,4 +1,4 @@
-"""Helpers for tests that run the CLIs as users do (see conftest.py for the suite's compiler settings)."""
+"""Helpers for tests that run the CLIs in child processes (see conftest.py for the suite's compiler settings)."""
 
 import contextlib
 import os
@@ -7,16 +7,6 @@ import signal
 # XLA:CPU's elemental emitter instead of the MLIR fusion emitters: compiles small programs in about half
 # the time (conftest.py sets it for the suite).
 SUITE_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
-
-
-def user_env(**extra: str) -> dict[str, str]:
-    """The environment for an end-to-end CLI run: the suite's, with the compiler as users have it."""
-    env = {k: v for k, v in os.environ.items() if k != "JAX_DISABLE_MOST_OPTIMIZATIONS"}
-    flags = env.pop("XLA_FLAGS", "").replace(SUITE_XLA_FLAG, "").strip()
-    if flags:
-        env["XLA_FLAGS"] = flags
-    env.update(extra)
-    return env
 
 
 def suite_env(xla_flags: str = "", **extra: str) -> dict[str, str]:

@@ -25,8 +25,9 @@ SHARED_DATA = Path(
 #   elemental code generator instead of its MLIR fusion emitters (`SUITE_XLA_FLAG`): both change speed
 #   and float rounding, not what a program computes. test_core_solver.py alone compiled some 1200 small
 #   programs (each eager jnp call on a new shape is one): the flag cut the cost of each from about 50 to
-#   28 ms on a 2-core AMD EPYC. The end-to-end CLI runs (`user_env()`) keep the default compiler, as
-#   users run it.
+#   28 ms on a 2-core AMD EPYC. The CLI subprocesses inherit both (tests/_suite.py suite_env); the
+#   calibration fits turn the optimisations back on around one program run many times
+#   (`optimised_compiler`).
 # A variable already set by whoever runs pytest wins (the XLA flag is added to XLA_FLAGS).
 _SUITE_ENV = {"JAX_DISABLE_MOST_OPTIMIZATIONS": "1", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
 
@@ -40,6 +41,10 @@ def pytest_configure(config):
         os.environ["JAX_COMPILATION_CACHE_DIR"] = cache
     for key, value in _SUITE_ENV.items():
         os.environ.setdefault(key, value)
+    # The workers and the CLI subprocesses (some 25 Python processes) write bytecode caches into the
+    # clone, as Python does by default: with PYTHONDONTWRITEBYTECODE set, each of them compiled the
+    # package's sources again (about 0.5 s of a 4 s import of fusion_jax, eval and train).
+    os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
     flags = os.environ.get("XLA_FLAGS", "")
     if SUITE_XLA_FLAG.split("=")[0] not in flags:  # a value set by whoever runs pytest wins
         os.environ["XLA_FLAGS"] = f"{flags} {SUITE_XLA_FLAG}".strip()

@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from _suite import sigint_for_children, user_env
+from _suite import sigint_for_children
 
 from eval.cli import main
 from eval.metrics import average_metrics, depth_metrics, error_sums, pooled_metrics
@@ -73,12 +73,11 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
     )
     stale = out / f".tiny.tmp-{int(dead.stdout)}-abc123"
     stale.mkdir(parents=True)
-    # The compiler as users have it (conftest turns XLA's optimisations off for the unit tests), at half
-    # the paper's resolution: the same code at a quarter of the pixels (39 s against 63 s at 256x192,
-    # alone on a 2-core AMD EPYC).
+    # A quarter of the paper's resolution, and the suite's compiler (conftest.py) like the unit tests:
+    # the CLI's contract does not depend on either. Alone on a 2-core AMD EPYC this command took 27 s,
+    # against 33 s at 128x96 and 45 s at 128x96 with XLA's optimisations on (compiling programs run once).
     r = run_cli(
-        "--path", str(seq), "--out", str(out), "--no-progress", "--resolution", "128x96", "--record",
-        env=user_env(),
+        "--path", str(seq), "--out", str(out), "--no-progress", "--resolution", "64x48", "--record",
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-2000:]
     folder = out / "tiny"

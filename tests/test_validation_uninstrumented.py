@@ -20,7 +20,7 @@ def test_validation_uninstrumented(request):
         pytest.skip("this run is itself uninstrumented: test_core_validation.py ran as it is")
     r = subprocess.run(
         [sys.executable, "-m", "pytest", "tests/test_core_validation.py", "-o", "addopts=", "-p", "no:xdist"]
-        + ["-p", "no:cacheprovider", "-q"],
+        + ["-p", "no:cacheprovider", "-p", "no:dash", "-p", "no:typeguard", "-q"],
         cwd=ROOT,
         capture_output=True,
         text=True,
