@@ -28,8 +28,17 @@ SHARED_DATA = Path(
 #   28 ms on a 2-core AMD EPYC. The CLI subprocesses inherit both (tests/_suite.py suite_env); the
 #   calibration fits turn the optimisations back on around one program run many times
 #   (`optimised_compiler`).
+# - no Python frames in the compiled programs' source locations (`JAX_TRACEBACK_IN_LOCATIONS_LIMIT=0`,
+#   default 100; debug metadata only, never what a program computes): lowering turns each equation's
+#   traceback into a location, and a test's stack is deep (pytest's frames, and under the suite's type
+#   checking a wrapper per call). test_core_gradients.py took 76 s
+#   instead of 89-95 s with it (2-core AMD EPYC, one process).
 # A variable already set by whoever runs pytest wins (the XLA flag is added to XLA_FLAGS).
-_SUITE_ENV = {"JAX_DISABLE_MOST_OPTIMIZATIONS": "1", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+_SUITE_ENV = {
+    "JAX_DISABLE_MOST_OPTIMIZATIONS": "1",
+    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+    "JAX_TRACEBACK_IN_LOCATIONS_LIMIT": "0",
+}
 
 
 def pytest_configure(config):
@@ -58,6 +67,9 @@ def pytest_configure(config):
     )
     jax.config.update(
         "jax_disable_most_optimizations", os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] not in ("", "0")
+    )
+    jax.config.update(
+        "jax_traceback_in_locations_limit", int(os.environ["JAX_TRACEBACK_IN_LOCATIONS_LIMIT"])
     )
 
 
