@@ -74,8 +74,9 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
     stale = out / f".tiny.tmp-{int(dead.stdout)}-abc123"
     stale.mkdir(parents=True)
     # A quarter of the paper's resolution, and the suite's compiler (conftest.py) like the unit tests:
-    # the CLI's contract does not depend on either. Alone on a 2-core AMD EPYC this command took 27 s,
-    # against 33 s at 128x96 and 45 s at 128x96 with XLA's optimisations on (compiling programs run once).
+    # the CLI's contract depends on neither. On a 2-core AMD EPYC the command took 27 s alone on a
+    # 4-frame scene, against 45 s at 128x96 with XLA's optimisations on (mostly compiling programs that
+    # run once).
     r = run_cli(
         "--path", str(seq), "--out", str(out), "--no-progress", "--resolution", "64x48", "--record",
     )  # fmt: skip
