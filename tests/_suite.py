@@ -1,4 +1,4 @@
-"""Helpers for tests that run the CLIs in child processes (see conftest.py for the suite's compiler settings)."""
+"""Helpers for tests that run the CLIs in child processes (conftest.py has the suite's compiler settings)."""
 
 import contextlib
 import os
