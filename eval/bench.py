@@ -1,7 +1,9 @@
 """`make bench`: timings of the jit-compiled core at 256x192x64 on this machine, against an OpenCV baseline.
 
-Medians of several runs after a warm-up (compilation excluded). Writes results/bench.json, with its
-provenance (``eval.provenance``) and, for the ratios with a target (``TARGETS``), whether it was met.
+Medians of several runs after a warm-up (compilation excluded); the timings that a target's ratio
+compares run in the same rounds, one call of each in turn (``interleaved_ms``). Writes
+results/bench.json, with its provenance (``eval.provenance``) and, for the ratios with a target
+(``TARGETS``), whether it was met.
 
 1. photometric update for one frame: cost volume + per-ray probability + fusion (fusion_jax)
 2. the baseline a user would write instead: an OpenCV plane sweep, cv2.remap per depth plane +
@@ -52,13 +54,24 @@ def target_verdicts(r: dict) -> dict[str, dict]:
 
 
 def median_ms(fn, repeats: int) -> float:
-    jax.block_until_ready(fn())  # warm-up: compile and fill caches
-    times = []
+    return interleaved_ms({"fn": fn}, repeats)["fn"]
+
+
+def interleaved_ms(fns: dict, repeats: int) -> dict[str, float]:
+    """The median time of each of ``fns`` (name -> function) in ms, each run once per round, in turn.
+
+    A ratio with a target compares two of them: timed in the same rounds, both see the same state of
+    the machine (clock speed, the other core's load, caches), where two phases timed one after the other
+    on a shared 2-core box can each catch a different one."""
+    for fn in fns.values():
+        jax.block_until_ready(fn())  # warm-up: compile and fill caches
+    times = {name: [] for name in fns}
     for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t)
-    return float(np.median(times) * 1e3)
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn())
+            times[name].append(time.perf_counter() - t)
+    return {name: float(np.median(ts) * 1e3) for name, ts in times.items()}
 
 
 def _ssd_3x3(warped, kf, valid):
@@ -190,16 +203,24 @@ def main(argv=None) -> int:
         "prior": prior_name,
     }
 
-    r["photometric_update_ms"] = median_ms(
-        lambda: fj.add_frame(state, ref.image, ref.pose, k, config).probabilities, args.repeats
-    )
     rel = np.linalg.inv(ref.world_from_camera) @ kf.world_from_camera
-    r["opencv_plane_sweep_ms"] = median_ms(
-        lambda: opencv_plane_sweep(kf.image, ref.image, k, rel, config), args.repeats
+
+    # The update and its OpenCV baselines in the same rounds (``interleaved_ms``): their ratio is a target.
+    def update():
+        return fj.add_frame(state, ref.image, ref.pose, k, config).probabilities
+
+    def homography_sweep():
+        return opencv_homography_sweep(kf.image, ref.image, k, rel, config)
+
+    times = interleaved_ms(
+        {
+            "photometric_update_ms": update,
+            "opencv_plane_sweep_ms": lambda: opencv_plane_sweep(kf.image, ref.image, k, rel, config),
+            "opencv_homography_sweep_ms": homography_sweep,
+        },
+        args.repeats,
     )
-    r["opencv_homography_sweep_ms"] = median_ms(
-        lambda: opencv_homography_sweep(kf.image, ref.image, k, rel, config), args.repeats
-    )
+    r.update(times)
     # The cost volumes agree where both are valid (a check that the baselines do the same work).
     pose_rk = fj.relative_pose(kf.pose, ref.pose)
     ours, valid = fj.photometric_cost_volume(kf.image, ref.image, k, pose_rk, config)
@@ -215,11 +236,12 @@ def main(argv=None) -> int:
         regulariser = fj.NormalRegulariser.from_prior(st.prior, weight=weight)
         return fj.extract_depth(st.probabilities, k, config, regulariser=regulariser, solver=solver)
 
-    def measure(key, solver, st=state, weight=fj.NormalRegulariser.paper_weight):
-        """Record ``key``_ms (median), _cost, _steps, _converged and _stop (why it stopped) of one
-        extraction; return it."""
+    def measure(key, solver, st=state, weight=fj.NormalRegulariser.paper_weight, timed=True):
+        """Record ``key``_ms (median; ``timed=False``: the caller times it), _cost, _steps, _converged and
+        _stop (why it stopped) of one extraction; return it."""
         result = extract(solver, st, weight)
-        r[f"{key}_ms"] = median_ms(lambda: extract(solver, st, weight).depth, args.repeats)
+        if timed:
+            r[f"{key}_ms"] = median_ms(lambda: extract(solver, st, weight).depth, args.repeats)
         r[f"{key}_cost"] = float(result.cost)
         r[f"{key}_steps"] = int(result.steps)
         r[f"{key}_converged"] = bool(result.converged)
@@ -270,10 +292,19 @@ def main(argv=None) -> int:
             f"{solver_name(source.extraction_solver)}"
         )
         # The shipped extraction: the stopping rule fitted with lambda (train.calibrate_extraction).
-        calibrated = measure("extraction_calibrated", source.extraction_solver, cal_state, lam)
-        continue_solve("extraction_calibrated", calibrated, cal_state, lam)
-        measure("gd100_calibrated", fj.PaperGD(), cal_state, lam)
-        measure("converged_calibrated", fj.StencilNewton(max_steps=1000), cal_state, lam)
+        solvers = {
+            "extraction_calibrated": source.extraction_solver,
+            "gd100_calibrated": fj.PaperGD(),
+            "converged_calibrated": fj.StencilNewton(max_steps=1000),
+        }
+        results = {key: measure(key, s, cal_state, lam, timed=False) for key, s in solvers.items()}
+        continue_solve("extraction_calibrated", results["extraction_calibrated"], cal_state, lam)
+        # The three in the same rounds (``interleaved_ms``): the shipped one's ratio to GD100 is a target.
+        times = interleaved_ms(
+            {f"{key}_ms": (lambda s=s: extract(s, cal_state, lam).depth) for key, s in solvers.items()},
+            args.repeats,
+        )
+        r.update(times)
         r["extraction_calibrated_vs_gd100"] = r["extraction_calibrated_ms"] / r["gd100_calibrated_ms"]
 
     if not args.no_network:
