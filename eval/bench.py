@@ -206,17 +206,14 @@ def main(argv=None) -> int:
     rel = np.linalg.inv(ref.world_from_camera) @ kf.world_from_camera
 
     # The update and its OpenCV baselines in the same rounds (``interleaved_ms``): their ratio is a target.
-    def update():
-        return fj.add_frame(state, ref.image, ref.pose, k, config).probabilities
-
-    def homography_sweep():
-        return opencv_homography_sweep(kf.image, ref.image, k, rel, config)
-
+    pair = (kf.image, ref.image, k, rel, config)  # the baselines' arguments
     times = interleaved_ms(
         {
-            "photometric_update_ms": update,
-            "opencv_plane_sweep_ms": lambda: opencv_plane_sweep(kf.image, ref.image, k, rel, config),
-            "opencv_homography_sweep_ms": homography_sweep,
+            "photometric_update_ms": lambda: (
+                fj.add_frame(state, ref.image, ref.pose, k, config).probabilities
+            ),
+            "opencv_plane_sweep_ms": lambda: opencv_plane_sweep(*pair),
+            "opencv_homography_sweep_ms": lambda: opencv_homography_sweep(*pair),
         },
         args.repeats,
     )

@@ -8,7 +8,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from _suite import SUITE_XLA_FLAG  # noqa: E402
+from _suite import SUITE_XLA_FLAG, suite_env  # noqa: E402
 
 # The real data: ../shared/data beside the repository, or FUSION_SHARED_DATA (.ci/run sets it when it
 # runs the suite in a fresh clone elsewhere). A fresh user machine has neither: those tests skip.
@@ -31,8 +31,8 @@ SHARED_DATA = Path(
 # - no Python frames in the compiled programs' source locations (`JAX_TRACEBACK_IN_LOCATIONS_LIMIT=0`,
 #   default 100; debug metadata only, never what a program computes): lowering turns each equation's
 #   traceback into a location, and a test's stack is deep (pytest's frames, and under the suite's type
-#   checking a wrapper per call). test_core_gradients.py took 76 s
-#   instead of 89-95 s with it (2-core AMD EPYC, one process).
+#   checking a wrapper per call). test_core_gradients.py took 76 s instead of 89-95 s with it (2-core
+#   AMD EPYC, one process).
 # A variable already set by whoever runs pytest wins (the XLA flag is added to XLA_FLAGS).
 _SUITE_ENV = {
     "JAX_DISABLE_MOST_OPTIMIZATIONS": "1",
@@ -54,9 +54,9 @@ def pytest_configure(config):
     # clone, as Python does by default: with PYTHONDONTWRITEBYTECODE set, each of them compiled the
     # package's sources again (about 0.5 s of a 4 s import of fusion_jax, eval and train).
     os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
-    flags = os.environ.get("XLA_FLAGS", "")
-    if SUITE_XLA_FLAG.split("=")[0] not in flags:  # a value set by whoever runs pytest wins
-        os.environ["XLA_FLAGS"] = f"{flags} {SUITE_XLA_FLAG}".strip()
+    # The flag is added to XLA_FLAGS (suite_env), unless whoever runs pytest set a value of it.
+    if SUITE_XLA_FLAG.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = suite_env(SUITE_XLA_FLAG)["XLA_FLAGS"]
     # jax may already be imported (a plugin): its config reads the environment only once.
     import jax
 
