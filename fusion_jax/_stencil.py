@@ -21,6 +21,8 @@ import jax.numpy as jnp
 import lineax as lx
 from jaxtyping import Array, ArrayLike, Float
 
+from ._compile import jit
+
 # Coarsening stops at this many unknowns; that grid is solved densely.
 COARSEST = 16
 # Damped-Jacobi weight of the smoother, and over-correction of the piecewise-constant coarse-grid step
@@ -123,8 +125,13 @@ class Multigrid(eqx.Module):
         return x + JACOBI_WEIGHT * (r - a.mv(x)) / a.centre
 
 
+@jit
 def solve_stencil(stencil: Stencil, rhs: Float[ArrayLike, "H W"], steps: int) -> Float[Array, "H W"]:
     """x ~ A^-1 rhs: ``steps`` iterations of conjugate gradients preconditioned by a multigrid V-cycle.
+
+    Compiled whole (``steps`` static): called eagerly, building the grid hierarchy and running its
+    V-cycles op by op compiled each primitive of each level's shape on its own, about 3x the time of
+    compiling the whole solve once.
 
     Written out rather than ``lineax.CG``: lineax's breakdown guard (|p^T A p| > 100 eps n |r^T M r|,
     n the number of unknowns) rejects the steps of a good preconditioner (step length near 1) once n is

@@ -186,23 +186,28 @@ def fused_state():
 
 @pytest.mark.parametrize("regulariser", fj.REGULARISERS, ids=lambda c: c.__name__)
 @pytest.mark.parametrize("solver", fj.SOLVERS, ids=lambda c: c.__name__)
-def test_extract_eager_jit_and_vmap_agree(fused_state, solver, regulariser):
-    """The same extraction eagerly, inside an outer jax.jit whose only inputs are closed-over constants
-    (the case where a per-argument "am I traced?" test picked the wrong compilation), and under vmap
-    (under that same outer jit: one compilation for both)."""
+def test_extract_eager_and_vmap_agree(fused_state, solver, regulariser):
+    """The same extraction eagerly and under jax.vmap inside an outer jax.jit (each ray of the batch its
+    own solve, stopped by its own test)."""
     eager = np.asarray(extract(fused_state, solver, regulariser).depth)
     probs = jnp.stack([fused_state.probabilities] * 2)
     reg, sol = make_regulariser(regulariser), make_solver(solver)
-
-    def outer():
-        closed_over = extract(fused_state, solver, regulariser).depth
-        batched = jax.vmap(lambda p: fj.extract_depth(p, K, CFG, regulariser=reg, solver=sol).depth)(probs)
-        return closed_over, batched
-
-    jitted, batched = jax.jit(outer)()
+    batched = jax.jit(
+        jax.vmap(lambda p: fj.extract_depth(p, K, CFG, regulariser=reg, solver=sol).depth)
+    )(probs)
     assert eager.shape == (H, W) and np.all(np.isfinite(eager))
-    for got in (jitted, batched[0], batched[1]):
+    for got in batched:
         np.testing.assert_allclose(np.asarray(got), eager, rtol=2e-3, atol=2e-3)
+
+
+def test_extract_under_jit_with_only_closed_over_constants(fused_state):
+    """Inside an outer jax.jit whose only inputs are closed-over constants: the case where a per-argument
+    "am I traced?" test picked the top-level compilation (whose compiler options JAX refuses inside a
+    trace). That choice is the entry point's (``fusion_jax._compile.jit``), the same for every solver
+    and regulariser, so the default extraction checks it."""
+    eager = np.asarray(extract(fused_state).depth)
+    jitted = jax.jit(lambda: extract(fused_state).depth)()
+    np.testing.assert_allclose(np.asarray(jitted), eager, rtol=2e-3, atol=2e-3)
 
 
 @pytest.mark.parametrize("mode", ("eager", "jit", "vmap", "grad"))

@@ -107,6 +107,18 @@ def test_multigrid_cg_solves_the_ill_conditioned_normal_system():
     assert residual(jacobi_cg(15)) > 10 * residual(fj.solve_stencil(s, b, 15))
 
 
+def dense_hessian(f, x):
+    """The dense Hessian of f at the flat x, column by column from one jit-compiled Hessian-vector product.
+
+    Not ``jax.jit(jax.hessian(f))``: with jax 0.10.2 on XLA:CPU (any compiler setting) the jit-compiled
+    dense Hessian of the normal term's cost on a 9x12 grid is wrong (asymmetric, entries up to 200 where
+    finite differences of the gradient put 0), and so is ``jit(vmap(hvp))`` over the basis, while each
+    single product agrees with the op-by-op ``jax.hessian`` to 3e-5 of entries of 250. Op by op is
+    right too, but compiles every primitive of every shape on its own: some 30x the time of this."""
+    hvp = jax.jit(lambda v: jax.jvp(jax.grad(f), (x,), (v,))[1])
+    return np.stack([np.asarray(hvp(e)) for e in jnp.eye(x.size, dtype=x.dtype)], axis=1)
+
+
 def test_normal_cost_hessian_matches_autodiff():
     h, w = 6, 7
     rng = np.random.default_rng(6)
@@ -114,8 +126,7 @@ def test_normal_cost_hessian_matches_autodiff():
     boundaries = jnp.asarray(rng.uniform(size=(h, w)), jnp.float32)
     rays = intrinsics_for(w, h).rays(h, w)
     regulariser = fj.NormalRegulariser(normals, boundaries, weight=1.0)
-    # Op by op: see test_prepared_normal_term_is_the_normal_term on jit-compiled dense Hessians.
-    dense = jax.hessian(lambda d: regulariser.unweighted_cost(d.reshape(h, w), rays))(jnp.ones(h * w))
+    dense = dense_hessian(lambda d: regulariser.unweighted_cost(d.reshape(h, w), rays), jnp.ones(h * w))
     stencil = jax.jit(lambda: regulariser.unweighted_hessian(rays).as_matrix())()
     np.testing.assert_allclose(np.asarray(stencil), np.asarray(dense), rtol=1e-4, atol=1e-4)
 
@@ -335,11 +346,8 @@ def test_prepared_normal_term_is_the_normal_term(shape):
     # Each side compiled whole (jax.jit): run op by op, every new shape is one more small compilation.
     want_cost = jax.jit(_paper_normal_cost)(depth, normals, boundaries, rays, 37.0)
     want_grad = jax.jit(jax.grad(_paper_normal_cost))(depth, normals, boundaries, rays, 37.0)
-    # The dense Hessian op by op, not under jax.jit: with jax 0.10.2 on XLA:CPU (any compiler setting)
-    # the jit-compiled Hessian of this cost is wrong (asymmetric, entries far outside the stencil that
-    # finite differences of the gradient put at 0), while single Hessian-vector products agree.
-    dense = jax.hessian(lambda d: _paper_normal_cost(d.reshape(h, w), normals, boundaries, rays, 37.0))(
-        depth.ravel()
+    dense = dense_hessian(
+        lambda d: _paper_normal_cost(d.reshape(h, w), normals, boundaries, rays, 37.0), depth.ravel()
     )
     for term, r in ((prepared, None), (regulariser, rays)):
         got = jax.jit(
