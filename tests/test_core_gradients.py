@@ -192,9 +192,11 @@ def test_extract_eager_and_vmap_agree(fused_state, solver, regulariser):
     eager = np.asarray(extract(fused_state, solver, regulariser).depth)
     probs = jnp.stack([fused_state.probabilities] * 2)
     reg, sol = make_regulariser(regulariser), make_solver(solver)
-    batched = jax.jit(
-        jax.vmap(lambda p: fj.extract_depth(p, K, CFG, regulariser=reg, solver=sol).depth)
-    )(probs)
+
+    def depth(p):
+        return fj.extract_depth(p, K, CFG, regulariser=reg, solver=sol).depth
+
+    batched = jax.jit(jax.vmap(depth))(probs)
     assert eager.shape == (H, W) and np.all(np.isfinite(eager))
     for got in batched:
         np.testing.assert_allclose(np.asarray(got), eager, rtol=2e-3, atol=2e-3)
