@@ -88,6 +88,7 @@ def test_the_fit_picks_the_best_eligible_rule_and_the_cheaper_of_a_tie(volumes):
     with pytest.raises(ValueError, match="GD100"):
         select([row(0.1, 4, eligible=False)])
     assert rule_solver(row(0.1, 8)).early_stop and not rule_solver(row(0.1, 1000)).early_stop
+    assert {rule_solver(row(0.1, b), cg_steps=2).cg_steps for b in (8, 1000)} == {2}
 
 
 def test_the_rule_round_trips_through_the_checkpoint(tmp_path):
@@ -96,7 +97,7 @@ def test_the_rule_round_trips_through_the_checkpoint(tmp_path):
     path = tiny_checkpoint(tmp_path / "c.msgpack", lambda_normal=100.0, scale_adaptation={"prior_std": 0.3})
     plain = PriorNetwork.from_checkpoint(path)
     assert dataclasses.asdict(plain.extraction_solver) == dataclasses.asdict(fj.StencilNewton())
-    rule = fj.StencilNewton(max_steps=8, early_stop=True)
+    rule = fj.StencilNewton(max_steps=8, cg_steps=3, early_stop=True)
     store_rule(path, load_checkpoint(path), 10.0, rule, {"l1_rel": 0.1})
     net = PriorNetwork.from_checkpoint(path)
     assert net.lambda_normal == 10.0 and net.metadata["scale_adaptation"] == {"prior_std": 0.3}

@@ -22,9 +22,13 @@ rule within ``--tie`` of it that takes fewer steps wins over it. The tail that `
 held out of its fit (``--holdout``) is scored on its own as well. In the same process the chosen rule,
 GD100 and the converged solve are timed on each volume.
 
+``--cg-steps`` sets the conjugate-gradient steps of each Newton system (``StencilNewton.cg_steps``) for
+every solve of the fit, the rule and the converged reference alike: fewer make each step cheaper and
+each Newton direction rougher, which the fit then scores like any other setting.
+
 The rule goes into the checkpoint's metadata (atomically) as ``extraction`` (``lambda_normal``,
-``max_steps``, ``rtol``, ``atol``, ``early_stop`` and the fit's records), ``lambda_normal`` is set to
-its lambda (``PriorNetwork.extraction_solver`` reads both), and the report into ``--report``.
+``max_steps``, ``cg_steps``, ``rtol``, ``atol``, ``early_stop`` and the fit's records), ``lambda_normal``
+is set to its lambda (``PriorNetwork.extraction_solver`` reads both), and the report into ``--report``.
 """
 
 from __future__ import annotations
@@ -93,11 +97,11 @@ def fused_volumes(sources, config, network, every, following, holdout, log) -> l
 
 
 @eqx.filter_jit
-def _trace(probabilities, intrinsics, config, regulariser, budgets):
+def _trace(probabilities, intrinsics, config, regulariser, budgets, cg_steps):
     """(depths, costs, steps, converged) of StencilNewton from the argmax at each budget (one loop)."""
     cost = fj.extraction_cost(probabilities, intrinsics, config, regulariser)
     depth0 = fj.argmax_depth(probabilities, config)
-    depths, steps, converged = fj.StencilNewton().iterates(cost, depth0, budgets)
+    depths, steps, converged = fj.StencilNewton(cg_steps=cg_steps).iterates(cost, depth0, budgets)
     return depths, jax.lax.map(cost, depths), steps, converged
 
 
@@ -105,8 +109,11 @@ def _l1(depth, gt) -> float:
     return depth_metrics(np.asarray(depth), gt)["l1_rel"]
 
 
-def score_grid(volumes: list[Volume], config, lambdas, budgets, log=None) -> dict:
-    """Per lambda: GD100's, the argmax's and each budget's per-volume L1-rel, cost and steps."""
+def score_grid(
+    volumes: list[Volume], config, lambdas, budgets, log=None, cg_steps: int = fj.StencilNewton.cg_steps
+) -> dict:
+    """Per lambda: GD100's, the argmax's and each budget's per-volume L1-rel, cost and steps (each Newton
+    system solved with ``cg_steps`` CG steps)."""
     budgets = tuple(sorted(set(budgets)))
     grid = {}
     argmax = [_l1(fj.argmax_depth(v.probabilities, config), v.gt) for v in volumes]
@@ -117,7 +124,7 @@ def score_grid(volumes: list[Volume], config, lambdas, budgets, log=None) -> dic
         for v in volumes:
             reg = fj.NormalRegulariser.from_prior(v.prior, weight=lam)
             depths, costs, steps, converged = _trace(
-                jnp.asarray(v.probabilities), v.intrinsics, config, reg, budgets
+                jnp.asarray(v.probabilities), v.intrinsics, config, reg, budgets, cg_steps
             )
             for i, b in enumerate(budgets):
                 rows[b]["l1_rel"].append(_l1(depths[i], v.gt))
@@ -182,11 +189,13 @@ def select(rows: list[dict], tie: float = TIE) -> dict:
     return min(near, key=lambda r: (r["mean_steps"], r["l1_rel"]))
 
 
-def rule_solver(row: dict, converged_steps: int = CONVERGED_STEPS) -> fj.StencilNewton:
+def rule_solver(
+    row: dict, converged_steps: int = CONVERGED_STEPS, cg_steps: int = fj.StencilNewton.cg_steps
+) -> fj.StencilNewton:
     """The solver of a chosen row: its budget as a fitted early stop, or the solve to convergence."""
     if row["max_steps"] >= converged_steps:
-        return fj.StencilNewton(max_steps=row["max_steps"])
-    return fj.StencilNewton(max_steps=row["max_steps"], early_stop=True)
+        return fj.StencilNewton(max_steps=row["max_steps"], cg_steps=cg_steps)
+    return fj.StencilNewton(max_steps=row["max_steps"], cg_steps=cg_steps, early_stop=True)
 
 
 def timings(volumes: list[Volume], config, lam: float, solvers: dict, repeats: int) -> dict:
@@ -215,6 +224,7 @@ def store_rule(path, ckpt, lambda_normal: float, solver: fj.StencilNewton, fit: 
     meta["extraction"] = {
         "lambda_normal": float(lambda_normal),
         "max_steps": solver.max_steps,
+        "cg_steps": solver.cg_steps,
         "rtol": solver.rtol,
         "atol": solver.atol,
         "early_stop": solver.early_stop,
@@ -237,6 +247,12 @@ def main(argv=None) -> int:
     p.add_argument("--holdout", type=float, default=0.3, help="train.calibrate_fusion's held-out tail")
     p.add_argument("--lambdas", default=",".join(f"{x:g}" for x in LAMBDAS))
     p.add_argument("--budgets", default=",".join(str(b) for b in BUDGETS))
+    p.add_argument(
+        "--cg-steps",
+        type=int,
+        default=fj.StencilNewton.cg_steps,
+        help="CG steps per Newton system in every solve of the fit (StencilNewton.cg_steps)",
+    )
     p.add_argument("--tie", type=float, default=TIE, help="L1-rel within which the cheaper rule wins")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per extraction (median)")
     p.add_argument("--report", default=None, help="also write the JSON report here")
@@ -251,10 +267,12 @@ def main(argv=None) -> int:
         budgets = tuple(int(x) for x in args.budgets.split(","))
         if any(lam <= 0 for lam in lambdas) or any(b < 1 or b >= CONVERGED_STEPS for b in budgets):
             raise ValueError
+        if args.cg_steps < 1:
+            raise ValueError
     except ValueError:
         print(
-            f"python -m train.calibrate_extraction: error: --lambdas need positive weights and --budgets "
-            f"step counts in 1..{CONVERGED_STEPS - 1}",
+            f"python -m train.calibrate_extraction: error: --lambdas need positive weights, --budgets "
+            f"step counts in 1..{CONVERGED_STEPS - 1} and --cg-steps a count >= 1",
             file=sys.stderr,
         )
         return 2
@@ -266,11 +284,11 @@ def main(argv=None) -> int:
         print(f"python -m train.calibrate_extraction: error: {e}", file=sys.stderr)
         return 2
     volumes = fused_volumes(sources, config, network, args.every, args.following, args.holdout, log)
-    grid = score_grid(volumes, config, lambdas, (*budgets, CONVERGED_STEPS), log)
+    grid = score_grid(volumes, config, lambdas, (*budgets, CONVERGED_STEPS), log, args.cg_steps)
     rows = candidates(grid, volumes)
     chosen = select(rows, args.tie)
     lam = chosen["lambda_normal"]
-    solver = rule_solver(chosen)
+    solver = rule_solver(chosen, cg_steps=args.cg_steps)
     log(f"chosen: lambda {lam:g}, {chosen['max_steps']} steps, L1-rel {chosen['l1_rel']:.4f}")
 
     def at(lam_, steps):
@@ -292,11 +310,21 @@ def main(argv=None) -> int:
         volumes,
         config,
         lam,
-        {"rule": solver, "gd100": fj.PaperGD(), "converged": fj.StencilNewton(max_steps=CONVERGED_STEPS)},
+        {
+            "rule": solver,
+            "gd100": fj.PaperGD(),
+            "converged": fj.StencilNewton(max_steps=CONVERGED_STEPS, cg_steps=args.cg_steps),
+        },
         args.repeats,
     )
     fit = {
-        "rule": {**chosen, "rtol": solver.rtol, "atol": solver.atol, "early_stop": solver.early_stop},
+        "rule": {
+            **chosen,
+            "cg_steps": solver.cg_steps,
+            "rtol": solver.rtol,
+            "atol": solver.atol,
+            "early_stop": solver.early_stop,
+        },
         "score": "mean over sources of the keyframe mean L1-rel (extracted from the argmax vs GT)",
         "argmax": {
             "l1_rel": source_mean(grid["argmax"], volumes),

@@ -122,7 +122,8 @@ class PriorNetwork:
     def extraction_solver(self) -> StencilNewton:
         """The solver of the normal term's extraction at ``lambda_normal``: the stopping rule that
         ``python -m train.calibrate_extraction`` fitted together with lambda (``extraction`` in the
-        metadata), ``StencilNewton(max_steps=..., rtol=..., early_stop=...)``; ``StencilNewton()`` (to
+        metadata), ``StencilNewton(max_steps=..., cg_steps=..., rtol=..., early_stop=...)`` (a rule
+        without ``cg_steps`` was fitted at the default); ``StencilNewton()`` (to
         convergence) for a checkpoint without one. A rule fitted at another lambda than the checkpoint's
         ``lambda_normal`` (which ``train.calibrate`` rewrites) does not apply: ``StencilNewton()``, with
         a warning. ValueError on a missing or out-of-range value."""
@@ -133,6 +134,7 @@ class PriorNetwork:
             fitted_at = float(stored["lambda_normal"])
             solver = StencilNewton(
                 max_steps=int(stored["max_steps"]),
+                cg_steps=int(stored.get("cg_steps", StencilNewton.cg_steps)),
                 rtol=float(stored["rtol"]),
                 atol=float(stored.get("atol", StencilNewton.atol)),
                 early_stop=bool(stored["early_stop"]),
