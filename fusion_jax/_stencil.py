@@ -130,8 +130,8 @@ def solve_stencil(stencil: Stencil, rhs: Float[ArrayLike, "H W"], steps: int) ->
     """x ~ A^-1 rhs: ``steps`` iterations of conjugate gradients preconditioned by a multigrid V-cycle.
 
     Compiled whole (``steps`` static): called eagerly, building the grid hierarchy and running its
-    V-cycles op by op compiled each primitive of each level's shape on its own, about 3x the time of
-    compiling the whole solve once.
+    V-cycles op by op compiled each primitive of each level's shape on its own, several times the time
+    of compiling the whole solve once.
 
     Written out rather than ``lineax.CG``: lineax's breakdown guard (|p^T A p| > 100 eps n |r^T M r|,
     n the number of unknowns) rejects the steps of a good preconditioner (step length near 1) once n is

@@ -111,10 +111,10 @@ def dense_hessian(f, x):
     """The dense Hessian of f at the flat x, column by column from one jit-compiled Hessian-vector product.
 
     Not ``jax.jit(jax.hessian(f))``: with jax 0.10.2 on XLA:CPU (any compiler setting) the jit-compiled
-    dense Hessian of the normal term's cost on a 9x12 grid is wrong (asymmetric, entries up to 200 where
-    finite differences of the gradient put 0), and so is ``jit(vmap(hvp))`` over the basis, while each
-    single product agrees with the op-by-op ``jax.hessian`` to 3e-5 of entries of 250. Op by op is
-    right too, but compiles every primitive of every shape on its own: some 30x the time of this."""
+    dense Hessian of the normal term's cost on a 9x12 grid is wrong (asymmetric, with large entries
+    where finite differences of the gradient put 0), and so is ``jit(vmap(hvp))`` over the basis, while each
+    single product agrees with the op-by-op ``jax.hessian`` (to float rounding). Op by op is right too,
+    but compiles every primitive of every shape on its own, far slower than this one program."""
     hvp = jax.jit(lambda v: jax.jvp(jax.grad(f), (x,), (v,))[1])
     return np.stack([np.asarray(hvp(e)) for e in jnp.eye(x.size, dtype=x.dtype)], axis=1)
 
