@@ -265,9 +265,11 @@ def main(argv=None) -> int:
     try:
         lambdas = tuple(float(x) for x in args.lambdas.split(","))
         budgets = tuple(int(x) for x in args.budgets.split(","))
-        if any(lam <= 0 for lam in lambdas) or any(b < 1 or b >= CONVERGED_STEPS for b in budgets):
-            raise ValueError
-        if args.cg_steps < 1:
+        if (
+            any(lam <= 0 for lam in lambdas)
+            or any(b < 1 or b >= CONVERGED_STEPS for b in budgets)
+            or args.cg_steps < 1
+        ):
             raise ValueError
     except ValueError:
         print(
