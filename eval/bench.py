@@ -44,6 +44,9 @@ from .provenance import command_line, provenance
 TARGETS = {"photometric_vs_homography_sweep": 0.25, "extraction_calibrated_vs_gd100": 0.5}
 
 
+ALWAYS_REFINE = fj.RotationRefinement(max_parallax=float("inf"))
+
+
 def target_verdicts(r: dict) -> dict[str, dict]:
     """For each ``TARGETS`` key ``r`` has: the target, the value and whether the value met it."""
     return {
@@ -214,6 +217,10 @@ def main(argv=None) -> int:
             ),
             "opencv_plane_sweep_ms": lambda: opencv_plane_sweep(*pair),
             "opencv_homography_sweep_ms": lambda: opencv_homography_sweep(*pair),
+            # The search run whatever the parallax (the bench pair's may be above the fitted gate).
+            "pose_refinement_ms": lambda: (
+                fj.refine_pose(state, ref.image, ref.pose, k, config, refinement=ALWAYS_REFINE).wxyz_xyz
+            ),
         },
         args.repeats,
     )

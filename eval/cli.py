@@ -104,6 +104,13 @@ def build_parser() -> argparse.ArgumentParser:
         "scale-adaptive prior, whose scale each keyframe estimates from its frames",
     )
     p.add_argument(
+        "--no-pose-refinement",
+        action="store_true",
+        help="fuse every frame at its given pose (the paper's model); default with the network prior: "
+        "where the camera barely translates, its rotation relative to the keyframe is refined "
+        "photometrically first (fusion_jax.refine_pose)",
+    )
+    p.add_argument(
         "--strict",
         action="store_true",
         help="an RGB frame that gets no depth frame in the association is an error (default: skipped "
@@ -246,8 +253,16 @@ def _run(args, out_root: Path, argv=None) -> int:
     except (DataError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    # Off with the uniform prior: the alignment weighs depths by the network's distribution (fj.refine_pose).
+    off = args.no_pose_refinement or args.prior != "network"
+    refinement = fj.NoPoseRefinement() if off else fj.RotationRefinement()
     result = evaluate_sequence(
-        sequence.frames, prior_source, config, lambda_normal=lambda_normal, progress=not args.no_progress
+        sequence.frames,
+        prior_source,
+        config,
+        lambda_normal=lambda_normal,
+        pose_refinement=refinement,
+        progress=not args.no_progress,
     )
     result.dropped = dict(sequence.dropped)
     result.command = shlex.join(["python", "-m", "eval", *(sys.argv[1:] if argv is None else argv)])

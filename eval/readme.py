@@ -14,6 +14,7 @@ Reads the run summaries in ``results/`` (committed; each names the command and m
 - ``ray_scaling.json``: ``python -m eval.ray_scaling``'s sequential vs Ray wall time;
 - ``extraction_calibration.json``: ``python -m train.calibrate_extraction --report``'s fit of the
   extraction's stopping rule with lambda;
+- ``pose_calibration.json``: ``python -m train.calibrate_pose --report``'s fit of the pose refinement;
 - ``throughput.json``: ``python -m eval.throughput``'s end-to-end times of ``fusion-jax reconstruct``
   and ``make eval``, cold and warm, with their targets met or missed;
 
@@ -49,6 +50,7 @@ BENCH_ROWS = (
     ("opencv_plane_sweep_ms", "OpenCV plane sweep, cv2.remap per plane + cv2.boxFilter", "ms"),
     ("opencv_homography_sweep_ms", "OpenCV plane sweep, cv2.warpPerspective per plane + cv2.boxFilter", "ms"),
     ("photometric_vs_homography_sweep", "photometric update / warpPerspective sweep", "x"),
+    ("pose_refinement_ms", "pose refinement, one frame (fj.refine_pose, the search always run)", "ms"),
     (
         "photometric_update_calibrated_ms",
         "photometric update with the fitted calibration (what `make eval` runs; + parallax per bin)",
@@ -414,6 +416,31 @@ def warp_section(w: dict) -> list[str]:
     ]
 
 
+def pose_section(c: dict) -> list[str]:
+    """The pose refinement's parallax threshold (``python -m train.calibrate_pose --report``)."""
+    lines = [
+        "### Pose refinement (`python -m train.calibrate_pose`)",
+        "",
+        *provenance_lines("pose_calibration.json", c),
+        f"Fitted on {', '.join(c['per_source'])} (never TUM): a frame's rotation is refined where the "
+        f"parallax (baseline / the prior's typical depth) is below max_parallax = "
+        f"{c['fitted']['max_parallax']:.4g} rad. Score: the mean 3x3 patch SSD of keyframe/frame pairs "
+        "warped with the keyframe's ground-truth depth (lower is better: the pose's photometric "
+        "consistency).",
+        "",
+        "| source | pairs | given poses | always refined | refined, tempered weights | fitted rule "
+        "| refined share |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, r in {**c["per_source"], "all": c["overall"]}.items():
+        lines.append(
+            f"| {name} | {r['pairs']} | {r['mean_given']:.3f} | {r['mean_refined']:.3f} | "
+            f"{r['mean_refined_tempered_weights']:.3f} | {r['mean_fitted']:.3f} | "
+            f"{r['refined_fraction']:.2f} |"
+        )
+    return [*lines, ""]
+
+
 def reconstruction_section(name: str, r: dict) -> list[str]:
     """A `fusion-jax reconstruct` run scored against GT depth: the maps, and the cloud's std filter."""
     mean, t = r["mean_over_keyframes"], r["timings_s"]
@@ -520,6 +547,7 @@ def render(results: Path) -> str:
         "ray_scaling.json",
         "extraction_calibration.json",
         "throughput.json",
+        "pose_calibration.json",
     }
     evals = [
         p
@@ -545,6 +573,8 @@ def render(results: Path) -> str:
         lines += scale_section(json.loads((results / "scale_calibration.json").read_text()))
     if (results / "extraction_calibration.json").is_file():
         lines += extraction_section(json.loads((results / "extraction_calibration.json").read_text()))
+    if (results / "pose_calibration.json").is_file():
+        lines += pose_section(json.loads((results / "pose_calibration.json").read_text()))
     if (results / "prior_comparison.json").is_file():
         lines += prior_section(json.loads((results / "prior_comparison.json").read_text()))
     for p in sorted(results.glob("reconstruction_*.json")):

@@ -81,7 +81,8 @@ def tables_from_metrics(m: dict, heading: str = "#") -> str:
         f"wall time {m['wall_time_s']:.1f} s",
         "",
         f"Prior: `{m['prior']}`; normal-term weight lambda = {m['lambda_normal']:g}; "
-        f"likelihood calibration: {m['calibration']}; prior scale: {m.get('scale_model', 'fixed')}. "
+        f"likelihood calibration: {m['calibration']}; prior scale: {m.get('scale_model', 'fixed')}; "
+        f"pose refinement: {m.get('pose_refinement', 'none')}. "
         "Metrics are averaged over keyframes (pooled figures in metrics.json).",
         "",
     ]
@@ -190,6 +191,7 @@ def metrics_json(result: EvaluationResult, sequence: str) -> dict:
         lambda_normal=result.lambda_normal,
         calibration=result.calibration,
         scale_model=result.scale_model,
+        pose_refinement=result.pose_refinement,
         scale=scale_summary(result),
         sequence=sequence,
         num_bins=u_bins(result.keyframes[0]) if result.keyframes else None,

@@ -105,6 +105,7 @@ class EvaluationResult:
     lambda_normal: float | None = None
     calibration: str = "paper"
     scale_model: str = "fixed"
+    pose_refinement: str = "none"  # repr of the frames' ``fj.AbstractPoseRefinement``
     extraction: str | None = None  # the normal term's extraction solver (``eval.priors.solver_name``)
     # Wall time of each stage, in seconds: network (priors), photometric (add_frame and the keyframe
     # policy's inlier test), warping (new keyframes from old volumes), extraction.
@@ -169,7 +170,7 @@ class _Stopwatch:
     """
 
     def __init__(self, pool: ThreadPoolExecutor | None = None):
-        self.times = {"network": 0.0, "photometric": 0.0, "warping": 0.0, "extraction": 0.0}
+        self.times = {"network": 0.0, "pose": 0.0, "photometric": 0.0, "warping": 0.0, "extraction": 0.0}
         self.pool = pool
 
     def run(self, stage: str, fn, *args, **kwargs):
@@ -250,7 +251,21 @@ class _Keyframe:
     def frames_fused(self) -> int:
         return int(self.states["fused"].frames_fused)
 
-    def add(self, frame: Frame):
+    def refined_pose(self, frame: Frame, refinement: fj.AbstractPoseRefinement):
+        """The frame's pose refined against this keyframe (``fj.refine_pose``) under the fused volume's
+        prior; every volume of the keyframe fuses the frame at this one pose (they share one cost volume)."""
+        return self.clock.run(
+            "pose",
+            fj.refine_pose,
+            self.states["fused"],
+            frame.image,
+            frame.pose,
+            frame.intrinsics,
+            self.config,
+            refinement=refinement,
+        )
+
+    def add(self, frame: Frame, pose):
         # The photometric volumes share the keyframe's image and pose and the frames they fused, so one
         # log-likelihood per frame (one cost volume) serves them all (``fj.frame_log_likelihood``).
         log_l = self.clock.run(
@@ -258,7 +273,7 @@ class _Keyframe:
             fj.frame_log_likelihood,
             self.states[PHOTOMETRIC_VOLUMES[0]],
             frame.image,
-            frame.pose,
+            pose,
             frame.intrinsics,
             self.config,
         )
@@ -358,17 +373,23 @@ def probe_pixels(gt: np.ndarray, count: int = 4) -> np.ndarray:
     return np.asarray(out)
 
 
+ROTATION_REFINEMENT = fj.RotationRefinement()
+
+
 def evaluate_sequence(
     frames: list[Frame],
     prior_source: PriorSource,
     config: fj.FusionConfig,
     *,
     lambda_normal: float = fj.NormalRegulariser.paper_weight,
+    pose_refinement: fj.AbstractPoseRefinement = ROTATION_REFINEMENT,
     progress: bool = True,
 ) -> EvaluationResult:
     """Map the sequence keyframe by keyframe (keyframe policy: ``fj.inlier_fraction``) and score all variants.
 
     ``lambda_normal``: the normal term's weight in every "Normals" row (TV keeps the paper's weight).
+    ``pose_refinement``: how each frame's pose is corrected against its keyframe before the inlier test
+    and the fusion (``fj.refine_pose``; ``fj.NoPoseRefinement()`` keeps the given poses, as the paper does).
 
     The first frame after a new keyframe is always fused; from then on a frame whose inlier fraction
     against the fused volume drops below ``config.keyframe_inlier_fraction`` starts a new keyframe.
@@ -376,23 +397,26 @@ def evaluate_sequence(
     """
     start = time.perf_counter()
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
-        return _evaluate(frames, prior_source, config, lambda_normal, progress, _Stopwatch(pool), start)
+        return _evaluate(
+            frames, prior_source, config, lambda_normal, pose_refinement, progress, _Stopwatch(pool), start
+        )
 
 
-def _evaluate(frames, prior_source, config, lambda_normal, progress, clock, start) -> EvaluationResult:
+def _evaluate(frames, prior_source, config, lambda_normal, refinement, progress, clock, start):
     weights = {fj.NormalRegulariser: {"weight": lambda_normal}}
     solvers = {fj.NormalRegulariser: prior_source.extraction_solver}
     results: list[KeyframeResult] = []
     current: _Keyframe | None = None
     pixels = None
     for i, frame in enumerate(tqdm(frames, desc="frames", unit="frame", disable=not progress)):
+        pose = None if current is None else current.refined_pose(frame, refinement)
         if current is not None and current.frames_fused >= 1:
             fraction = clock.run(
                 "photometric",
                 fj.inlier_fraction,
                 current.states["fused"],
                 frame.image,
-                frame.pose,
+                pose,
                 frame.intrinsics,
                 config,
             )
@@ -416,7 +440,7 @@ def _evaluate(frames, prior_source, config, lambda_normal, progress, clock, star
             )
             pixels = probe_pixels(frame.depth)
             continue
-        current.add(frame)
+        current.add(frame, pose)
     if current is not None and current.frames_fused >= 1:
         results.append(current.finish(pixels))
     return EvaluationResult(
@@ -427,6 +451,7 @@ def _evaluate(frames, prior_source, config, lambda_normal, progress, clock, star
         stage_times_s=clock.times,
         calibration=prior_source.calibration_name,
         scale_model=prior_source.scale_name,
+        pose_refinement=repr(refinement),
         lambda_normal=lambda_normal,
         extraction=solver_name(prior_source.extraction_solver),
     )

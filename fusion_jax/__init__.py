@@ -47,6 +47,7 @@ from ._mapper import init_keyframe as init_keyframe
 from ._mapper import inlier_fraction as inlier_fraction
 from ._mapper import needs_new_keyframe as needs_new_keyframe
 from ._mapper import prior_volume as prior_volume
+from ._mapper import refine_pose as refine_pose
 from ._mapper import sequence_scale as sequence_scale
 from ._newton import AbstractCoupling as AbstractCoupling
 from ._newton import StencilQuasiNewton as StencilQuasiNewton
@@ -62,6 +63,10 @@ from ._photometric import photometric_cost_volume as photometric_cost_volume
 from ._photometric import photometric_log_likelihood as photometric_log_likelihood
 from ._photometric import photometric_logits as photometric_logits
 from ._photometric import warp_coordinates as warp_coordinates
+from ._pose import AbstractPoseRefinement as AbstractPoseRefinement
+from ._pose import NoPoseRefinement as NoPoseRefinement
+from ._pose import RotationRefinement as RotationRefinement
+from ._pose import quadratic_search as quadratic_search
 from ._prior import Prior as Prior
 from ._prior import constant_prior as constant_prior
 from ._prior import uniform_prior as uniform_prior

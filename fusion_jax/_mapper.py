@@ -30,6 +30,7 @@ from ._image import normalise_image
 from ._likelihood import PAPER_LIKELIHOOD, AbstractLikelihood, FrameLikelihood
 from ._occupancy import warp_distribution
 from ._photometric import masked_ssd, normalised_cost_volume, normalised_cost_volume_and_steps, patch_ssd
+from ._pose import AbstractPoseRefinement, NoPoseRefinement, RotationRefinement
 from ._prior import Prior
 from ._scale import FIXED_SCALE, AbstractScaleModel, ScaleEstimate
 
@@ -346,6 +347,60 @@ def add_frame(
     return _add_frame(
         *_checked_frame(state, image, world_from_camera, intrinsics, config, keyframe_intrinsics)
     )
+
+
+# Compiled with XLA's default options, not ``_compile.jit``'s: without the YNNPACK fusions this program
+# (the alignment cost's log-sum-exp over the bins, on batches of 27 rotations) ran several times slower
+# on the 2-core machine; ``make bench`` times it (the "pose refinement" row).
+@eqx.filter_jit
+def _refine_pose(state, keyframe_normalised, reference_normalised, pose, intrinsics, config, refinement):
+    keyframe_intrinsics, frame_intrinsics = intrinsics  # see _checked_frame
+    reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
+    # The network's own distribution at the keyframe's scale estimate, not the calibration's tempered
+    # prior_log: a frame's alignment wants the depths the network finds likely, and a flat prior lets
+    # pixels match along long epipolar segments (results/pose_calibration.json compares the two).
+    network = _network_distribution(state.prior)
+    if state.scale_model.adapts:
+        network = scale_depth_distribution(network, state.scale.factor, config)
+    refined = refinement.refine(
+        keyframe_normalised,
+        reference_normalised,
+        jnp.log(jnp.maximum(network, 1e-8)),
+        keyframe_intrinsics,
+        frame_intrinsics,
+        reference_from_keyframe,
+        config,
+    )
+    return state.world_from_keyframe @ refined.inverse()
+
+
+ROTATION_REFINEMENT = RotationRefinement()
+
+
+def refine_pose(
+    state: KeyframeState,
+    image: Float[ArrayLike, "H W 3"],
+    world_from_camera,
+    intrinsics: Intrinsics,
+    config: FusionConfig,
+    *,
+    refinement: AbstractPoseRefinement = ROTATION_REFINEMENT,
+    keyframe_intrinsics: Intrinsics | None = None,
+) -> jaxlie.SE3:
+    """The frame's camera-to-world pose with its rotation relative to the keyframe corrected by
+    ``refinement`` (``_pose.py``: the rotation that best explains the frame under the keyframe's prior,
+    depth integrated out; the camera centre is kept). Pass the result to ``add_frame``,
+    ``frame_log_likelihood`` and ``inlier_fraction`` in place of the given pose. ``intrinsics`` and
+    ``keyframe_intrinsics`` as in ``add_frame``; ``NoPoseRefinement()`` returns the pose unchanged."""
+    if not isinstance(refinement, AbstractPoseRefinement):
+        raise TypeError(
+            f"refinement: need an AbstractPoseRefinement (RotationRefinement(), NoPoseRefinement()), "
+            f"got {type(refinement).__name__}"
+        )
+    checked = _checked_frame(state, image, world_from_camera, intrinsics, config, keyframe_intrinsics)
+    if isinstance(refinement, NoPoseRefinement):  # the given pose itself, not its round trip via T_rk
+        return checked[3]
+    return _refine_pose(*checked, refinement)
 
 
 def frame_log_likelihood(

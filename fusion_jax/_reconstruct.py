@@ -45,7 +45,16 @@ from ._camera import Intrinsics, as_pose
 from ._config import FusionConfig
 from ._extraction import DEFAULT_SOLVER, Init, extract_depth
 from ._likelihood import PAPER_LIKELIHOOD, AbstractLikelihood
-from ._mapper import add_frame, init_keyframe, inlier_fraction, needs_new_keyframe, sequence_scale
+from ._mapper import (
+    ROTATION_REFINEMENT,
+    add_frame,
+    init_keyframe,
+    inlier_fraction,
+    needs_new_keyframe,
+    refine_pose,
+    sequence_scale,
+)
+from ._pose import AbstractPoseRefinement
 from ._prior import Prior
 from ._regularisers import AbstractRegulariser, NormalRegulariser
 from ._scale import FIXED_SCALE, AbstractScaleModel
@@ -164,6 +173,7 @@ def reconstruct(
     init: Init = "argmax",
     solver: AbstractExtractionSolver | None = None,
     views: Sequence[ViewPlan] | None = None,
+    pose_refinement: AbstractPoseRefinement = ROTATION_REFINEMENT,
     progress: bool = False,
 ) -> Reconstruction:
     """Keyframe depth and std maps of N posed images (see the module docstring).
@@ -181,6 +191,8 @@ def reconstruct(
     is not one for another). With a ``ScaleAdaptation`` each keyframe estimates the prior's
     scale from its frames, starting from the last keyframe's estimate (the sequence's).
     views: the keyframes and the frames each fuses (``select_views``); None is the sequential policy.
+    pose_refinement: how each frame's pose is corrected against its keyframe before it is tested and
+    fused (``refine_pose``; ``NoPoseRefinement()`` keeps the given poses, as the paper does).
     Needs at least 2 images.
     """
     model = prior if isinstance(prior, PriorModel) else PriorModel(prior)
@@ -211,6 +223,12 @@ def reconstruct(
             references=tuple(references),
             scale=float(state.scale.factor),
             scale_log_std=float(state.scale.std),
+        )
+
+    def refine(state, image, i, index):
+        """Frame i's pose, refined against the keyframe ``index``'s state."""
+        return refine_pose(
+            state, image, poses[i], ks[i], config, refinement=pose_refinement, keyframe_intrinsics=ks[index]
         )
 
     # A finished keyframe's extraction runs in a worker thread while the loop maps the next frames:
@@ -253,7 +271,8 @@ def reconstruct(
                 )
                 for r in plan.references:
                     frame = jnp.asarray(images[r], jnp.float32)
-                    state = add_frame(state, frame, poses[r], ks[r], config, keyframe_intrinsics=ks[index])
+                    pose = refine(state, frame, r, index)
+                    state = add_frame(state, frame, pose, ks[r], config, keyframe_intrinsics=ks[index])
                 if int(state.frames_fused) >= 1:
                     finish(pool, plan.references)
             while pending:
@@ -274,10 +293,9 @@ def reconstruct(
                 )
                 index = i
                 continue
+            pose = refine(state, image, i, index)
             if int(state.frames_fused) >= 1:
-                fraction = inlier_fraction(
-                    state, image, poses[i], ks[i], config, keyframe_intrinsics=ks[index]
-                )
+                fraction = inlier_fraction(state, image, pose, ks[i], config, keyframe_intrinsics=ks[index])
                 if needs_new_keyframe(fraction, config):
                     finish(pool)
                     same = _same(ks[index], ks[i])  # the volume warp takes one K for both keyframes
@@ -294,7 +312,7 @@ def reconstruct(
                     )
                     index = i
                     continue
-            state = add_frame(state, image, poses[i], ks[i], config, keyframe_intrinsics=ks[index])
+            state = add_frame(state, image, pose, ks[i], config, keyframe_intrinsics=ks[index])
         if int(state.frames_fused) >= 1:
             finish(pool)
         while pending:

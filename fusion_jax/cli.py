@@ -38,6 +38,7 @@ import numpy as np
 from ._camera import Intrinsics
 from ._config import FusionConfig
 from ._likelihood import PaperLikelihood
+from ._pose import NoPoseRefinement, RotationRefinement
 from ._prior import uniform_prior
 from ._reconstruct import PriorModel, keep_mask, point_cloud, reconstruct, shipped_network_prior
 from ._regularisers import NormalRegulariser, TVRegulariser
@@ -207,6 +208,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="keep the network's metric scale (the paper's prior); default: each keyframe estimates the "
         "prior's scale from its frames, so poses in any units work",
+    )
+    r.add_argument(
+        "--no-pose-refinement",
+        action="store_true",
+        help="fuse every frame at its given pose (the paper's model); default with the network prior: "
+        "where the camera barely translates, each frame's rotation relative to its keyframe is refined "
+        "photometrically first (fusion_jax.refine_pose)",
     )
     r.add_argument(
         "--resolution", type=_resolution, default=(256, 192), help="keyframe WIDTHxHEIGHT (default 256x192)"
@@ -561,6 +569,11 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
         weight = float(make_regulariser.weight)
         solver = StencilNewton()
     views, plans = _views(args, fmt, posed)
+    # The alignment weighs depths by the network's distribution: with the uniform prior it has nothing
+    # to weigh them by (a pixel would match anywhere along its epipolar segment), so it is off there.
+    refinement = (
+        NoPoseRefinement() if args.no_pose_refinement or args.prior != "network" else RotationRefinement()
+    )
     # A model with sparse points (COLMAP, SfM) is mapped in the network's units, and written back in its
     # own: its poses are divided by the pose units per metre its points give (pose_unit_scale).
     unit = (pose_unit_scale(posed, model.prior, config) if args.prior == "network" else None) or 1.0
@@ -579,6 +592,7 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
         init=init,
         solver=solver,
         views=plans,
+        pose_refinement=refinement,
         progress=not args.no_progress,
     )
     if not result.keyframes:
@@ -667,6 +681,7 @@ def _reconstruct_and_write(args, images, out, fmt, posed, sfm, config, start) ->
             else model.likelihood.to_dict(),
             "scale_model": "fixed" if isinstance(model.scale, FixedScale) else model.scale.to_dict(),
             "init": init,
+            "pose_refinement": repr(refinement),
             "max_relative_std": args.max_std,
             "confidence": "1 / (1 + std / depth)",
             "resolution": [width, height],

@@ -1,0 +1,195 @@
+"""`python -m train.calibrate_pose`: fit the parallax below which a frame's rotation is refined (not on TUM).
+
+``fj.RotationRefinement`` corrects a frame's rotation against its keyframe (``fusion_jax/_pose.py``).
+Where the camera barely translates, a rotation error of a few tenths of a degree moves the warp as
+much as the parallax does, and correcting it is what lets the cost volume see depth; where the
+parallax is large, the error matters less and the alignment's own mistakes (occlusions, patches seen
+at an angle, long epipolar segments) matter more. ``max_parallax`` is the parallax angle (baseline
+over the prior's typical depth, ``fusion_jax._pose.parallax_angle``) below which it refines.
+
+For keyframe/frame pairs of the calibration sources (the held-out frames of HoloLens and 7-Scenes, as
+``train.calibrate_fusion``; a TUM folder is refused), the score of a pose is the mean 3x3 patch SSD of
+the two normalised images warped with the keyframe's ground-truth depth: the photometric consistency
+of the pose, read from ground truth, on training data only. Each pair is scored at its given pose and
+at the refined one; the fitted threshold minimises the mean score of "refine below the threshold,
+keep the given pose above it" over all pairs. The report (``--report``) also compares the alignment's
+weights (the network's distribution, which the mapper uses, against the calibration's tempered prior)
+and gives the scores per source; ``fj.RotationRefinement``'s default ``max_parallax`` is the fitted
+value (a test checks they agree).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import fusion_jax as fj
+from fusion_jax._bins import scale_depth_distribution
+from fusion_jax._pose import parallax_angle
+from fusion_jax.data import DataError, atomic_file
+from fusion_jax.network import CheckpointError
+
+from .calibrate_fusion import load_inputs
+
+
+def pose_score(keyframe, frame, world_from_frame) -> float:
+    """Mean 3x3 patch SSD over the keyframe pixels with ground-truth depth that land in the frame."""
+    depth = jnp.asarray(keyframe.depth)
+    reference_from_keyframe = fj.relative_pose(keyframe.pose, fj.as_pose(world_from_frame))
+    ssd, ok = fj.patch_ssd(
+        fj.normalise_image(keyframe.image),
+        fj.normalise_image(frame.image),
+        jnp.where(depth > 0, depth, 1.0),
+        keyframe.intrinsics,
+        reference_from_keyframe,
+        frame.intrinsics,
+    )
+    m = ok & (depth > 0)
+    return float(jnp.sum(jnp.where(m, ssd, 0.0)) / jnp.maximum(jnp.sum(m), 1))
+
+
+def score_pairs(frames, network, likelihood, scale, config, every: int, gaps, log) -> list[dict]:
+    """One row per (keyframe, keyframe + gap): its parallax angle and the score of each pose."""
+    always = fj.RotationRefinement(max_parallax=float("inf"))
+    refine_tempered = jax.jit(always.refine, static_argnums=(6,))
+    rows = []
+    for i in range(0, len(frames) - max(gaps), every):
+        key = frames[i]
+        prior = network.predict(key.image, key.intrinsics)
+        state = fj.init_keyframe(key.image, key.pose, prior, config, calibration=likelihood, scale=scale)
+        network_log = jnp.log(
+            jnp.maximum(
+                scale_depth_distribution(
+                    prior.probabilities / jnp.sum(prior.probabilities, -1, keepdims=True),
+                    state.scale.factor,
+                    config,
+                ),
+                1e-8,
+            )
+        )
+        for g in gaps:
+            f = frames[i + g]
+            relative = fj.relative_pose(key.pose, f.pose)
+            refined = fj.refine_pose(state, f.image, f.pose, f.intrinsics, config, refinement=always)
+            tempered = refine_tempered(
+                state.normalised,
+                fj.normalise_image(f.image),
+                state.prior_log,
+                key.intrinsics,
+                f.intrinsics,
+                relative,
+                config,
+            )
+            rows.append(
+                {
+                    "keyframe": i,
+                    "frame": i + g,
+                    "parallax": float(parallax_angle(network_log, relative, config)),
+                    "given": pose_score(key, f, f.pose),
+                    "refined": pose_score(key, f, refined),
+                    "refined_tempered_weights": pose_score(key, f, key.pose @ tempered.inverse()),
+                }
+            )
+        log(f"  keyframe {i}: {len(rows)} pairs")
+    return rows
+
+
+def fit_threshold(rows: list[dict]) -> tuple[float, float]:
+    """(threshold, mean score): refine where parallax < threshold. Candidates: 0 (never), +inf
+    (always) and the midpoints between consecutive parallaxes; the lowest mean wins (the smaller
+    threshold on a tie)."""
+    par = np.array([r["parallax"] for r in rows])
+    given = np.array([r["given"] for r in rows])
+    refined = np.array([r["refined"] for r in rows])
+    order = np.sort(par)
+    candidates = [0.0, *((order[1:] + order[:-1]) / 2), float("inf")]
+    scores = [float(np.mean(np.where(par < c, refined, given))) for c in candidates]
+    best = int(np.argmin(scores))
+    return float(candidates[best]), scores[best]
+
+
+def summary(rows, threshold) -> dict:
+    par = np.array([r["parallax"] for r in rows])
+    out = {"pairs": len(rows)}
+    for key in ("given", "refined", "refined_tempered_weights"):
+        out[f"mean_{key}"] = float(np.mean([r[key] for r in rows]))
+    gated = np.where(par < threshold, [r["refined"] for r in rows], [r["given"] for r in rows])
+    out["mean_fitted"] = float(np.mean(gated))
+    out["refined_fraction"] = float(np.mean(par < threshold))
+    out["worse_than_given_when_refined"] = int(
+        np.sum([(p < threshold) and r["refined"] > 1.02 * r["given"] for p, r in zip(par, rows, strict=True)])
+    )
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m train.calibrate_pose", description=__doc__.splitlines()[0])
+    p.add_argument(
+        "checkpoint", nargs="?", default=None, help="network checkpoint (default: the shipped one)"
+    )
+    p.add_argument("--hololens", default="../shared/data/hololens/dvmvs_000")
+    p.add_argument("--sevenscenes", default="../shared/data/7scenes/redkitchen_even500")
+    p.add_argument("--unseen-network", action="append", default=[], metavar="CKPT")
+    p.add_argument("--every", type=int, default=10, help="a keyframe every N frames (default 10)")
+    p.add_argument("--gaps", default="1,2,3,5", help="frames after each keyframe to pair it with")
+    p.add_argument("--report", default=None, help="write the JSON report here")
+    args = p.parse_args(argv)
+    try:
+        gaps = [int(g) for g in args.gaps.split(",")]
+    except ValueError:
+        p.error(f"--gaps: need comma-separated positive integers, got {args.gaps!r}")
+    if args.every < 1 or not gaps or min(gaps) < 1:
+        p.error(f"--every and --gaps must be >= 1, got --every {args.every} --gaps {args.gaps}")
+    if args.checkpoint is None:
+        from fusion_jax.network import DEFAULT_CHECKPOINT
+
+        args.checkpoint = str(DEFAULT_CHECKPOINT)
+
+    def log(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    try:
+        _, network, config, sources = load_inputs(args)
+    except (CheckpointError, DataError, OSError) as e:
+        print(f"python -m train.calibrate_pose: error: {e}", file=sys.stderr)
+        return 2
+    from eval.provenance import command_line, provenance
+
+    record = provenance(command_line("train.calibrate_pose", argv))
+    per_source = {}
+    for name, frames, net in sources:
+        log(f"{name}: {len(frames)} frames")
+        per_source[name] = score_pairs(
+            frames, net, network.likelihood, network.scale_model, config, args.every, gaps, log
+        )
+    rows = [r for v in per_source.values() for r in v]
+    if not rows:
+        print("python -m train.calibrate_pose: error: no keyframe pairs in the sources", file=sys.stderr)
+        return 2
+    threshold, _ = fit_threshold(rows)
+    report = {
+        **record,
+        "fitted": {"max_parallax": threshold},
+        "every": args.every,
+        "gaps": gaps,
+        "overall": summary(rows, threshold),
+        "per_source": {n: summary(v, threshold) for n, v in per_source.items()},
+        "pairs": per_source,
+        "minutes": (time.perf_counter() - t0) / 60,
+    }
+    log(f"max_parallax {threshold:.4g}: {json.dumps(report['overall'])}")
+    if args.report:
+        with atomic_file(args.report) as tmp:
+            tmp.write_text(json.dumps(report, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
