@@ -97,7 +97,9 @@ class RotationRefinement(AbstractPoseRefinement):
     images do not); ``parallax_std``: sigma about the axis z x t (0.017 degrees: held); ``max_cost``:
     c_max, in normalised intensity squared (unit variance images: 4 is a 2-sigma difference);
     ``max_parallax``: refine only where ``parallax_angle`` is below it, radians (fitted; above it the
-    given rotation is kept, and the search is not run).
+    given rotation is kept, and the search is not run); ``weights``: q, "network" (the network's own
+    distribution at the keyframe's scale estimate) or "prior" (the keyframe's ``prior_log``, the
+    likelihood calibration's tempered prior); ``refine_pose`` passes the one named.
     """
 
     rounds: int = eqx.field(static=True, default=2)
@@ -107,6 +109,12 @@ class RotationRefinement(AbstractPoseRefinement):
     parallax_std: float = eqx.field(static=True, default=0.0003)
     # Fitted by python -m train.calibrate_pose on HoloLens and 7-Scenes (results/pose_calibration.json).
     max_parallax: float = eqx.field(static=True, default=0.025472447276115417)
+    weights: str = eqx.field(static=True, default="prior")
+
+    def __check_init__(self):
+        if self.weights not in ("network", "prior"):
+            raise ValueError(f"RotationRefinement.weights: 'network' or 'prior', got {self.weights!r}")
+
     max_cost: float = eqx.field(static=True, default=4.0)
 
     def objective(

@@ -159,3 +159,8 @@ def test_quadratic_search_never_goes_uphill():
 
     x = fj.quadratic_search(f, jnp.zeros(3), 0.5, 3)
     assert float(f(x)) <= float(f(jnp.zeros(3)))
+
+
+def test_unknown_weights_are_refused():
+    with pytest.raises(ValueError, match="RotationRefinement.weights"):
+        fj.RotationRefinement(weights="uniform")

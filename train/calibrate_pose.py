@@ -25,7 +25,6 @@ import json
 import sys
 import time
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -54,10 +53,23 @@ def pose_score(keyframe, frame, world_from_frame) -> float:
     return float(jnp.sum(jnp.where(m, ssd, 0.0)) / jnp.maximum(jnp.sum(m), 1))
 
 
+# The alignment's variants compared (each with the search always run): its weights q (the network's own
+# distribution, or the calibration's tempered prior) and the prior width about the axis z x t (held
+# tight, or as loose as about the other axes).
+VARIANTS = {
+    f"{weights} weights, {label}": (weights, std)
+    for weights in ("network", "prior")
+    for label, std in (("held", 0.0003), ("free", 0.0175))
+}
+
+
 def score_pairs(frames, network, likelihood, scale, config, every: int, gaps, log) -> list[dict]:
-    """One row per (keyframe, keyframe + gap): its parallax angle and the score of each pose."""
-    always = fj.RotationRefinement(max_parallax=float("inf"))
-    refine_tempered = jax.jit(always.refine, static_argnums=(6,))
+    """One row per (keyframe, keyframe + gap): its parallax angle, the score of the given pose and of
+    each variant's refined pose."""
+    refiners = {
+        name: fj.RotationRefinement(max_parallax=float("inf"), parallax_std=std, weights=weights)
+        for name, (weights, std) in VARIANTS.items()
+    }
     rows = []
     for i in range(0, len(frames) - max(gaps), every):
         key = frames[i]
@@ -76,37 +88,32 @@ def score_pairs(frames, network, likelihood, scale, config, every: int, gaps, lo
         for g in gaps:
             f = frames[i + g]
             relative = fj.relative_pose(key.pose, f.pose)
-            refined = fj.refine_pose(state, f.image, f.pose, f.intrinsics, config, refinement=always)
-            tempered = refine_tempered(
-                state.normalised,
-                fj.normalise_image(f.image),
-                state.prior_log,
-                key.intrinsics,
-                f.intrinsics,
-                relative,
-                config,
-            )
+            scores = {
+                name: pose_score(
+                    key, f, fj.refine_pose(state, f.image, f.pose, f.intrinsics, config, refinement=r)
+                )
+                for name, r in refiners.items()
+            }
             rows.append(
                 {
                     "keyframe": i,
                     "frame": i + g,
                     "parallax": float(parallax_angle(network_log, relative, config)),
                     "given": pose_score(key, f, f.pose),
-                    "refined": pose_score(key, f, refined),
-                    "refined_tempered_weights": pose_score(key, f, key.pose @ tempered.inverse()),
+                    "refined": scores,
                 }
             )
         log(f"  keyframe {i}: {len(rows)} pairs")
     return rows
 
 
-def fit_threshold(rows: list[dict]) -> tuple[float, float]:
-    """(threshold, mean score): refine where parallax < threshold. Candidates: 0 (never), +inf
-    (always) and the midpoints between consecutive parallaxes; the lowest mean wins (the smaller
-    threshold on a tie)."""
+def fit_threshold(rows: list[dict], variant: str) -> tuple[float, float]:
+    """(threshold, mean score) of ``variant``: refine where parallax < threshold. Candidates: 0
+    (never), +inf (always) and the midpoints between consecutive parallaxes; the lowest mean wins (the
+    smaller threshold on a tie)."""
     par = np.array([r["parallax"] for r in rows])
     given = np.array([r["given"] for r in rows])
-    refined = np.array([r["refined"] for r in rows])
+    refined = np.array([r["refined"][variant] for r in rows])
     order = np.sort(par)
     candidates = [0.0, *((order[1:] + order[:-1]) / 2), float("inf")]
     scores = [float(np.mean(np.where(par < c, refined, given))) for c in candidates]
@@ -114,18 +121,20 @@ def fit_threshold(rows: list[dict]) -> tuple[float, float]:
     return float(candidates[best]), scores[best]
 
 
-def summary(rows, threshold) -> dict:
+def summary(rows, variant: str, threshold: float) -> dict:
+    """Mean scores of the given poses, of ``variant`` always refined, and of the rule at ``threshold``."""
     par = np.array([r["parallax"] for r in rows])
-    out = {"pairs": len(rows)}
-    for key in ("given", "refined", "refined_tempered_weights"):
-        out[f"mean_{key}"] = float(np.mean([r[key] for r in rows]))
-    gated = np.where(par < threshold, [r["refined"] for r in rows], [r["given"] for r in rows])
-    out["mean_fitted"] = float(np.mean(gated))
-    out["refined_fraction"] = float(np.mean(par < threshold))
-    out["worse_than_given_when_refined"] = int(
-        np.sum([(p < threshold) and r["refined"] > 1.02 * r["given"] for p, r in zip(par, rows, strict=True)])
-    )
-    return out
+    given = np.array([r["given"] for r in rows])
+    refined = np.array([r["refined"][variant] for r in rows])
+    use = par < threshold
+    return {
+        "pairs": len(rows),
+        "mean_given": float(np.mean(given)),
+        "mean_refined": float(np.mean(refined)),
+        "mean_fitted": float(np.mean(np.where(use, refined, given))),
+        "refined_fraction": float(np.mean(use)),
+        "worse_than_given_when_refined": int(np.sum(use & (refined > 1.02 * given))),
+    }
 
 
 def main(argv=None) -> int:
@@ -173,18 +182,27 @@ def main(argv=None) -> int:
     if not rows:
         print("python -m train.calibrate_pose: error: no keyframe pairs in the sources", file=sys.stderr)
         return 2
-    threshold, _ = fit_threshold(rows)
+    fits = {v: fit_threshold(rows, v) for v in VARIANTS}
+    variant = min(fits, key=lambda v: fits[v][1])
+    threshold = fits[variant][0]
+    weights, std = VARIANTS[variant]
     report = {
         **record,
-        "fitted": {"max_parallax": threshold},
+        "fitted": {"variant": variant, "weights": weights, "parallax_std": std, "max_parallax": threshold},
+        "variants": {
+            v: {"max_parallax": t, "mean_fitted": m, "overall": summary(rows, v, t)}
+            for v, (t, m) in fits.items()
+        },
         "every": args.every,
         "gaps": gaps,
-        "overall": summary(rows, threshold),
-        "per_source": {n: summary(v, threshold) for n, v in per_source.items()},
+        "overall": summary(rows, variant, threshold),
+        "per_source": {n: summary(r, variant, threshold) for n, r in per_source.items()},
         "pairs": per_source,
         "minutes": (time.perf_counter() - t0) / 60,
     }
-    log(f"max_parallax {threshold:.4g}: {json.dumps(report['overall'])}")
+    for v, r in report["variants"].items():
+        log(f"{v}: max_parallax {r['max_parallax']:.4g}: {json.dumps(r['overall'])}")
+    log(f"fitted: {report['fitted']}")
     if args.report:
         with atomic_file(args.report) as tmp:
             tmp.write_text(json.dumps(report, indent=1) + "\n")
