@@ -417,25 +417,37 @@ def warp_section(w: dict) -> list[str]:
 
 
 def pose_section(c: dict) -> list[str]:
-    """The pose refinement's parallax threshold (``python -m train.calibrate_pose --report``)."""
+    """The pose refinement's variants and gate (``python -m train.calibrate_pose --report``)."""
+    f = c["fitted"]
     lines = [
         "### Pose refinement (`python -m train.calibrate_pose`)",
         "",
         *provenance_lines("pose_calibration.json", c),
-        f"Fitted on {', '.join(c['per_source'])} (never TUM): a frame's rotation is refined where the "
-        f"parallax (baseline / the prior's typical depth) is below max_parallax = "
-        f"{c['fitted']['max_parallax']:.4g} rad. Score: the mean 3x3 patch SSD of keyframe/frame pairs "
-        "warped with the keyframe's ground-truth depth (lower is better: the pose's photometric "
-        "consistency).",
+        f"Fitted on {', '.join(c['per_source'])} (never TUM). Score: the mean 3x3 patch SSD of "
+        f"{c['overall']['pairs']} keyframe/frame pairs warped with the keyframe's ground-truth depth "
+        "(lower is better: the pose's photometric consistency). Each variant of the alignment with its "
+        "own fitted gate (refine where the parallax is below max_parallax):",
         "",
-        "| source | pairs | given poses | always refined | refined, tempered weights | fitted rule "
-        "| refined share |",
-        "|---|---|---|---|---|---|---|",
+        "| variant | max_parallax (rad) | given poses | always refined | fitted rule | refined share |",
+        "|---|---|---|---|---|---|",
     ]
-    for name, r in {**c["per_source"], "all": c["overall"]}.items():
+    for name, v in c["variants"].items():
+        r = v["overall"]
+        chosen = " (chosen)" if name == f["variant"] else ""
         lines.append(
-            f"| {name} | {r['pairs']} | {r['mean_given']:.3f} | {r['mean_refined']:.3f} | "
-            f"{r['mean_refined_tempered_weights']:.3f} | {r['mean_fitted']:.3f} | "
+            f"| {name}{chosen} | {v['max_parallax']:.4g} | {r['mean_given']:.3f} | {r['mean_refined']:.3f} | "
+            f"{r['mean_fitted']:.3f} | {r['refined_fraction']:.2f} |"
+        )
+    lines += [
+        "",
+        "Per source, the chosen variant:",
+        "",
+        "| source | pairs | given | fitted rule | refined share |",
+    ]
+    lines.append("|---|---|---|---|---|")
+    for name, r in c["per_source"].items():
+        lines.append(
+            f"| {name} | {r['pairs']} | {r['mean_given']:.3f} | {r['mean_fitted']:.3f} | "
             f"{r['refined_fraction']:.2f} |"
         )
     return [*lines, ""]

@@ -109,7 +109,8 @@ def test_eval_cli_end_to_end(tiny_sequence, tmp_path):
                     assert solve["converged"] == (solve["stop_reason"] == "converged")
     assert metrics["frames"] == 3 and metrics["keyframes"] >= 1
     assert metrics["failed_keyframes"] == 0
-    assert set(metrics["stage_times_s"]) == {"network", "photometric", "warping", "extraction"}
+    assert set(metrics["stage_times_s"]) == {"network", "pose", "photometric", "warping", "extraction"}
+    assert metrics["pose_refinement"].startswith("RotationRefinement(")
     assert metrics["stage_times_s"]["extraction"] > 0 and metrics["stage_times_s"]["network"] > 0
     assert metrics["prior"].startswith("network:")
     # Better than a uniform volume (log K nats) on the scene it fused: the network's and the fusion's GT NLL.
