@@ -356,19 +356,16 @@ def add_frame(
 def _refine_pose(state, keyframe_normalised, reference_normalised, pose, intrinsics, config, refinement):
     keyframe_intrinsics, frame_intrinsics = intrinsics  # see _checked_frame
     reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
-    # The alignment's weights (RotationRefinement.weights): the keyframe's prior factor, or the network's
-    # own distribution at the keyframe's scale estimate (as the scale estimator uses).
-    if getattr(refinement, "weights", "prior") == "network":
-        network = _network_distribution(state.prior)
-        if state.scale_model.adapts:
-            network = scale_depth_distribution(network, state.scale.factor, config)
-        weights = jnp.log(jnp.maximum(network, 1e-8))
-    else:
-        weights = state.prior_log
+    # The network's own distribution at the keyframe's scale estimate, beside the keyframe's prior factor:
+    # the refinement picks its weights and reads its gate's typical depth from them.
+    network = _network_distribution(state.prior)
+    if state.scale_model.adapts:
+        network = scale_depth_distribution(network, state.scale.factor, config)
     refined = refinement.refine(
         keyframe_normalised,
         reference_normalised,
-        weights,
+        state.prior_log,
+        jnp.log(jnp.maximum(network, 1e-8)),
         keyframe_intrinsics,
         frame_intrinsics,
         reference_from_keyframe,

@@ -14,8 +14,8 @@ the frame's camera, T_rk(omega) = exp(omega) T_rk, at the minimum of
 
 over the keyframe pixels p of a grid (every ``stride``-th pixel), with B a 3x3 box blur of the
 normalised images (it widens the basin of the alignment to a few pixels), d_k the bin midpoints, q_p
-the keyframe's prior per ray (``prior_log``, normalised; ``refine_pose`` passes the network's own
-distribution at the keyframe's scale estimate), tau = T / 9 (one pixel's share of the
+the weights per ray (normalised: the keyframe's prior factor or the network's own distribution at its
+scale estimate, ``RotationRefinement.weights``), tau = T / 9 (one pixel's share of the
 3x3 patch SSD's temperature T) and c_max a cap for occlusions and specularities.
 
 f is the negative log marginal likelihood of the frame under the prior, depth integrated out. A
@@ -64,12 +64,14 @@ class AbstractPoseRefinement(eqx.Module):
         keyframe_normalised: Float[ArrayLike, "H W 3"],
         reference_normalised: Float[ArrayLike, "H W 3"],
         prior_log: Float[ArrayLike, "H W K"],
+        network_log: Float[ArrayLike, "H W K"],
         keyframe_intrinsics: Intrinsics,
         reference_intrinsics: Intrinsics,
         reference_from_keyframe: jaxlie.SE3,
         config: FusionConfig,
     ) -> jaxlie.SE3:
-        """T_rk, corrected; ``prior_log`` is the keyframe's prior per ray (log, any normalisation)."""
+        """T_rk, corrected. ``prior_log``: the keyframe's prior factor per ray; ``network_log``: the
+        network's own distribution at the keyframe's scale estimate (both logs, any normalisation)."""
 
 
 class NoPoseRefinement(AbstractPoseRefinement):
@@ -80,6 +82,7 @@ class NoPoseRefinement(AbstractPoseRefinement):
         keyframe_normalised,
         reference_normalised,
         prior_log,
+        network_log,
         keyframe_intrinsics,
         reference_intrinsics,
         reference_from_keyframe,
@@ -99,7 +102,7 @@ class RotationRefinement(AbstractPoseRefinement):
     ``max_parallax``: refine only where ``parallax_angle`` is below it, radians (fitted; above it the
     given rotation is kept, and the search is not run); ``weights``: q, "network" (the network's own
     distribution at the keyframe's scale estimate) or "prior" (the keyframe's ``prior_log``, the
-    likelihood calibration's tempered prior); ``refine_pose`` passes the one named.
+    likelihood calibration's tempered prior).
     """
 
     rounds: int = eqx.field(static=True, default=2)
@@ -110,29 +113,29 @@ class RotationRefinement(AbstractPoseRefinement):
     # Fitted by python -m train.calibrate_pose on HoloLens and 7-Scenes (results/pose_calibration.json).
     max_parallax: float = eqx.field(static=True, default=0.025472447276115417)
     weights: str = eqx.field(static=True, default="prior")
+    max_cost: float = eqx.field(static=True, default=4.0)
 
     def __check_init__(self):
         if self.weights not in ("network", "prior"):
             raise ValueError(f"RotationRefinement.weights: 'network' or 'prior', got {self.weights!r}")
 
-    max_cost: float = eqx.field(static=True, default=4.0)
-
     def objective(
         self,
         keyframe_normalised,
         reference_normalised,
-        prior_log,
+        weights_log,
         keyframe_intrinsics,
         reference_intrinsics,
         reference_from_keyframe,
         config,
     ):
-        """f as a function of omega (see the module docstring), with its images, prior and grid fixed."""
+        """f as a function of omega (see the module docstring), with its images, weights q (log, any
+        normalisation) and grid fixed."""
         return _objective(
             self,
             keyframe_normalised,
             reference_normalised,
-            prior_log,
+            weights_log,
             keyframe_intrinsics,
             reference_intrinsics,
             reference_from_keyframe,
@@ -144,6 +147,7 @@ class RotationRefinement(AbstractPoseRefinement):
         keyframe_normalised,
         reference_normalised,
         prior_log,
+        network_log,
         keyframe_intrinsics,
         reference_intrinsics,
         reference_from_keyframe,
@@ -152,13 +156,14 @@ class RotationRefinement(AbstractPoseRefinement):
         f = self.objective(
             keyframe_normalised,
             reference_normalised,
-            prior_log,
+            prior_log if self.weights == "prior" else network_log,
             keyframe_intrinsics,
             reference_intrinsics,
             reference_from_keyframe,
             config,
         )
-        small = parallax_angle(prior_log, reference_from_keyframe, config) < self.max_parallax
+        # The gate reads the network's typical depth, whichever weights the alignment uses (as fitted).
+        small = parallax_angle(network_log, reference_from_keyframe, config) < self.max_parallax
         omega = jax.lax.cond(
             small,
             lambda: quadratic_search(f, jnp.zeros(3, jnp.float32), self.step, self.rounds),
