@@ -69,9 +69,9 @@ class NetworkPriorSource(PriorSource):
         except ValueError as e:
             raise DataError(f"{self.name}: {e}") from None
         if "scale_adaptation" in meta:
-            self.scale_name = (
-                "adaptive (" + ", ".join(f"{k} {v:.3g}" for k, v in self.scale_model.to_dict().items()) + ")"
-            )
+            self.scale_name = "adaptive (" + ", ".join(
+                f"{k} {v:.3g}" for k, v in self.scale_model.to_dict().items()
+            ) + ")"
 
     def __call__(self, image, intrinsics: fj.Intrinsics) -> fj.Prior:
         return self.network.predict(image, intrinsics)
