@@ -47,6 +47,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jaxlie
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._bins import bin_depths
@@ -241,18 +242,22 @@ def _objective(
 def quadratic_search(f, x0: Float[Array, " 3"], step: float, rounds: int) -> Float[Array, " 3"]:
     """Minimise f over a 3-vector by fitted quadratics on shrinking grids.
 
-    Each round evaluates f on the 27 points x + step {-1, 0, 1}^3 (one batched pass), fits a quadratic
-    by least squares and moves to its minimum where the fit is convex and the minimum lies within 1.5
-    steps of x, else to the grid's best point; a move that does not lower f is refused. The step halves
-    every round. Why not derivatives: bilinear interpolation makes f piecewise smooth, its exact Hessian
-    measures the kinks between pixels (10x the curvature of the basin, and of either sign), while the
-    fit sees the basin's shape at the grid's scale."""
-    grid = jnp.stack(jnp.meshgrid(*([jnp.arange(-1.0, 2.0)] * 3), indexing="ij"), -1).reshape(-1, 3)
+    Each round evaluates f on 19 points x + step g, g in {-1, 0, 1}^3 with at most two non-zero
+    coordinates (one batched pass), fits a quadratic by least squares and moves to its minimum where
+    the fit is convex and the minimum lies within 1.5 steps of x, else to the grid's best point; a move
+    that does not lower f is refused. The step halves every round. Why not derivatives: bilinear
+    interpolation makes f piecewise smooth, its exact Hessian measures the kinks between pixels (far
+    larger than the basin's curvature, and of either sign), while the fit sees the basin's shape at the
+    grid's scale."""
+    cube = np.stack(np.meshgrid(*([np.arange(-1.0, 2.0)] * 3), indexing="ij"), -1).reshape(-1, 3)
+    # The 19 points of {-1, 0, 1}^3 with at most two non-zero coordinates (the corners left out): they
+    # still determine all ten coefficients of a quadratic in 3 variables, at 19 evaluations, not 27.
+    grid = jnp.asarray(cube[np.sum(np.abs(cube), axis=1) <= 2], jnp.float32)
     i, j = jnp.triu_indices(3)
     design = jnp.concatenate(
-        [jnp.ones((27, 1)), grid, grid[:, i] * grid[:, j] * jnp.where(i == j, 0.5, 1.0)], axis=1
+        [jnp.ones((grid.shape[0], 1)), grid, grid[:, i] * grid[:, j] * jnp.where(i == j, 0.5, 1.0)], axis=1
     )
-    fit = jnp.linalg.pinv(design)  # (10, 27): the least-squares coefficients of the 27 values
+    fit = jnp.linalg.pinv(design)  # (10, 19): the least-squares coefficients of the 19 values
     batched = jax.vmap(f)
 
     def one_round(r, carry):
