@@ -152,13 +152,19 @@ def test_quadratic_search_finds_a_quadratic_minimum(centre):
 
 
 def test_quadratic_search_never_goes_uphill():
-    """A function whose fitted quadratic points the wrong way (a sharp dip at the start): refused moves."""
+    """A narrow bump, unseen by the grids, sits where the fitted quadratic puts the minimum: the move
+    there would raise f, and is refused."""
+    c = jnp.asarray([0.3, 0.0, 0.0])
 
     def f(x):
-        return jnp.sum(x**2) - 5.0 * jnp.exp(-jnp.sum(x**2) / 1e-4)
+        d = jnp.sum((x - c) ** 2)
+        return d + 10.0 * jnp.exp(-d / 1e-4)
 
-    x = fj.quadratic_search(f, jnp.zeros(3), 0.5, 3)
+    x = fj.quadratic_search(f, jnp.zeros(3), 0.5, 1)  # one round: the refused move is the only one
     assert float(f(x)) <= float(f(jnp.zeros(3)))
+    np.testing.assert_array_equal(np.asarray(x), 0.0)
+    # Later rounds, on finer grids, see farther than 1.5 steps and walk instead.
+    assert float(f(fj.quadratic_search(f, jnp.zeros(3), 0.5, 3))) < float(f(jnp.zeros(3)))
 
 
 def test_unknown_weights_are_refused():
