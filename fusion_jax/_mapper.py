@@ -126,12 +126,24 @@ def _network_distribution(prior: Prior) -> Float[Array, "H W K"]:
     return prior.probabilities / jnp.sum(prior.probabilities, axis=-1, keepdims=True)
 
 
-def _scaled_prior_log(prior: Prior, estimate: ScaleEstimate, likelihood, scale_model, config):
-    """log q_s: the likelihood's prior factor of the network's distribution at scale exp(estimate.mean)."""
+def _scaled_network(prior: Prior, estimate: ScaleEstimate, scale_model, config) -> Float[Array, "H W K"]:
+    """The network's distribution at scale exp(estimate.mean)."""
     p = _network_distribution(prior)
     if scale_model.adapts:  # a static property: a fixed scale skips the shift (the identity)
         p = scale_depth_distribution(p, estimate.factor, config)
-    return likelihood.prior_log(p, config)
+    return p
+
+
+def _scaled_prior_log(prior: Prior, estimate: ScaleEstimate, likelihood, scale_model, config):
+    """log q_s: the likelihood's prior factor of the network's distribution at scale exp(estimate.mean)."""
+    return likelihood.prior_log(_scaled_network(prior, estimate, scale_model, config), config)
+
+
+def network_log(state: KeyframeState, config: FusionConfig) -> Float[Array, "H W K"]:
+    """log of the network's own distribution at the keyframe's current scale estimate (floored at 1e-8):
+    what a pose refinement weighs depths by and reads its gate's typical depth from."""
+    p = _scaled_network(state.prior, state.scale, state.scale_model, config)
+    return jnp.log(jnp.maximum(p, 1e-8))
 
 
 def _volume(prior_log, warped_log, evidence):
@@ -350,22 +362,19 @@ def add_frame(
 
 
 # Compiled with XLA's default options, not ``_compile.jit``'s: without the YNNPACK fusions this program
-# (the alignment cost's log-sum-exp over the bins, on batches of 27 rotations) ran several times slower
+# (the alignment cost's log-sum-exp over the bins, on batches of 19 rotations) ran several times slower
 # on the 2-core machine; ``make bench`` times it (the "pose refinement" row).
 @eqx.filter_jit
 def _refine_pose(state, keyframe_normalised, reference_normalised, pose, intrinsics, config, refinement):
     keyframe_intrinsics, frame_intrinsics = intrinsics  # see _checked_frame
     reference_from_keyframe = relative_pose(state.world_from_keyframe, pose)
-    # The network's own distribution at the keyframe's scale estimate, beside the keyframe's prior factor:
-    # the refinement picks its weights and reads its gate's typical depth from them.
-    network = _network_distribution(state.prior)
-    if state.scale_model.adapts:
-        network = scale_depth_distribution(network, state.scale.factor, config)
+    # The network's own distribution beside the keyframe's prior factor: the refinement picks its
+    # weights and reads its gate's typical depth from them.
     refined = refinement.refine(
         keyframe_normalised,
         reference_normalised,
         state.prior_log,
-        jnp.log(jnp.maximum(network, 1e-8)),
+        network_log(state, config),
         keyframe_intrinsics,
         frame_intrinsics,
         reference_from_keyframe,

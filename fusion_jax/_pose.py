@@ -132,16 +132,46 @@ class RotationRefinement(AbstractPoseRefinement):
     ):
         """f as a function of omega (see the module docstring), with its images, weights q (log, any
         normalisation) and grid fixed."""
-        return _objective(
-            self,
-            keyframe_normalised,
-            reference_normalised,
-            weights_log,
-            keyframe_intrinsics,
-            reference_intrinsics,
-            reference_from_keyframe,
-            config,
-        )
+        h, w, channels = keyframe_normalised.shape
+        s = self.stride
+        key = _blur(jnp.asarray(keyframe_normalised))[s // 2 :: s, s // 2 :: s]
+        log_q = jax.nn.log_softmax(jnp.asarray(weights_log)[s // 2 :: s, s // 2 :: s], axis=-1)
+        ref = _blur(jnp.asarray(reference_normalised))
+        rays = keyframe_intrinsics.rays(h, w)[s // 2 :: s, s // 2 :: s]
+        depths = bin_depths(config)
+        tau = config.photometric_temperature / 9.0
+        r0 = reference_from_keyframe.rotation().as_matrix()
+        t = reference_from_keyframe.translation()
+        k = reference_intrinsics
+        # The rotation axis whose flow mimics the lateral translation's parallax (z x t, in the frame's
+        # camera): a rotation about it is what a wrong depth scale looks like, so its prior is parallax_std.
+        lateral = jnp.cross(jnp.asarray([0.0, 0.0, 1.0]), t)
+        norm = jnp.linalg.norm(lateral)
+        axis = jnp.where(norm > 1e-9, lateral / jnp.maximum(norm, 1e-9), 0.0)
+
+        def f(omega):
+            rotation = jaxlie.SO3.exp(omega).as_matrix() @ r0
+            rotated = jnp.einsum("ij,...j->...i", rotation, rays)
+            x, y, z = (depths * rotated[..., i, None] + t[i] for i in range(3))
+            safe_z = jnp.where(z > 1e-6, z, 1e-6)
+            taps = bilinear_taps(k.fx * x / safe_z + k.cx, k.fy * y / safe_z + k.cy, h, w)
+            squared = sum((taps.sample(ref[..., c]) - key[..., c, None]) ** 2 for c in range(channels))
+            # A sample outside the frame is no evidence: each pixel's likelihood is over its bins that land
+            # inside, with q renormalised over them (a pixel with none adds nothing). Counting them at
+            # c_max instead would reward rotations that keep more samples inside, whatever the images say.
+            inside = taps.valid & (z > 1e-6)
+            cost = jnp.minimum(squared, self.max_cost)
+            num = jax.nn.logsumexp(jnp.where(inside, log_q - cost / tau, -1e30), axis=-1)
+            den = jax.nn.logsumexp(jnp.where(inside, log_q, -1e30), axis=-1)
+            data = jnp.where(jnp.any(inside, axis=-1), den - num, 0.0)
+            along = jnp.dot(omega, axis)
+            return (
+                jnp.sum(data)
+                + jnp.sum(omega**2) / (2.0 * self.prior_std**2)
+                + along**2 * (1.0 / self.parallax_std**2 - 1.0 / self.prior_std**2) / 2.0
+            )
+
+        return f
 
     def refine(
         self,
@@ -185,58 +215,6 @@ def parallax_angle(
 
 def _blur(image):
     return box_sum_3x3(image) / box_sum_3x3(jnp.ones(image.shape[:2] + (1,), image.dtype))
-
-
-def _objective(
-    model,
-    keyframe_normalised,
-    reference_normalised,
-    prior_log,
-    keyframe_intrinsics,
-    reference_intrinsics,
-    reference_from_keyframe,
-    config,
-):
-    h, w, channels = keyframe_normalised.shape
-    s = model.stride
-    key = _blur(jnp.asarray(keyframe_normalised))[s // 2 :: s, s // 2 :: s]
-    log_q = jax.nn.log_softmax(jnp.asarray(prior_log)[s // 2 :: s, s // 2 :: s], axis=-1)
-    ref = _blur(jnp.asarray(reference_normalised))
-    rays = keyframe_intrinsics.rays(h, w)[s // 2 :: s, s // 2 :: s]
-    depths = bin_depths(config)
-    tau = config.photometric_temperature / 9.0
-    r0 = reference_from_keyframe.rotation().as_matrix()
-    t = reference_from_keyframe.translation()
-    k = reference_intrinsics
-    # The rotation axis whose flow mimics the lateral translation's parallax (z x t, in the frame's
-    # camera): a rotation about it is what a wrong depth scale looks like, so its prior is parallax_std.
-    lateral = jnp.cross(jnp.asarray([0.0, 0.0, 1.0]), t)
-    norm = jnp.linalg.norm(lateral)
-    axis = jnp.where(norm > 1e-9, lateral / jnp.maximum(norm, 1e-9), 0.0)
-
-    def f(omega):
-        rotation = jaxlie.SO3.exp(omega).as_matrix() @ r0
-        rotated = jnp.einsum("ij,...j->...i", rotation, rays)
-        x, y, z = (depths * rotated[..., i, None] + t[i] for i in range(3))
-        safe_z = jnp.where(z > 1e-6, z, 1e-6)
-        taps = bilinear_taps(k.fx * x / safe_z + k.cx, k.fy * y / safe_z + k.cy, h, w)
-        squared = sum((taps.sample(ref[..., c]) - key[..., c, None]) ** 2 for c in range(channels))
-        # A sample outside the frame is no evidence: each pixel's likelihood is over its bins that land
-        # inside, with q renormalised over them (a pixel with none adds nothing). Counting them at
-        # c_max instead would reward rotations that keep more samples inside, whatever the images say.
-        inside = taps.valid & (z > 1e-6)
-        cost = jnp.minimum(squared, model.max_cost)
-        num = jax.nn.logsumexp(jnp.where(inside, log_q - cost / tau, -1e30), axis=-1)
-        den = jax.nn.logsumexp(jnp.where(inside, log_q, -1e30), axis=-1)
-        data = jnp.where(jnp.any(inside, axis=-1), den - num, 0.0)
-        along = jnp.dot(omega, axis)
-        return (
-            jnp.sum(data)
-            + jnp.sum(omega**2) / (2.0 * model.prior_std**2)
-            + along**2 * (1.0 / model.parallax_std**2 - 1.0 / model.prior_std**2) / 2.0
-        )
-
-    return f
 
 
 def quadratic_search(f, x0: Float[Array, " 3"], step: float, rounds: int) -> Float[Array, " 3"]:

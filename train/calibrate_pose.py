@@ -5,7 +5,7 @@ Where the camera barely translates, a rotation error of a few tenths of a degree
 much as the parallax does, and correcting it is what lets the cost volume see depth; where the
 parallax is large, the error matters less and the alignment's own mistakes (occlusions, patches seen
 at an angle, long epipolar segments) matter more. ``max_parallax`` is the parallax angle (baseline
-over the prior's typical depth, ``fusion_jax._pose.parallax_angle``) below which it refines.
+over the network's typical depth, ``fusion_jax._pose.parallax_angle``) below which it refines.
 
 For keyframe/frame pairs of the calibration sources (the held-out frames of HoloLens and 7-Scenes, as
 ``train.calibrate_fusion``; a TUM folder is refused), the score of a pose is the mean 3x3 patch SSD of
@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import fusion_jax as fj
-from fusion_jax._bins import scale_depth_distribution
+from fusion_jax._mapper import network_log
 from fusion_jax._pose import parallax_angle
 from fusion_jax.data import DataError, atomic_file
 from fusion_jax.network import CheckpointError
@@ -75,16 +75,7 @@ def score_pairs(frames, network, likelihood, scale, config, every: int, gaps, lo
         key = frames[i]
         prior = network.predict(key.image, key.intrinsics)
         state = fj.init_keyframe(key.image, key.pose, prior, config, calibration=likelihood, scale=scale)
-        network_log = jnp.log(
-            jnp.maximum(
-                scale_depth_distribution(
-                    prior.probabilities / jnp.sum(prior.probabilities, -1, keepdims=True),
-                    state.scale.factor,
-                    config,
-                ),
-                1e-8,
-            )
-        )
+        weights = network_log(state, config)  # what refine_pose's gate reads the depth from
         for g in gaps:
             f = frames[i + g]
             relative = fj.relative_pose(key.pose, f.pose)
@@ -98,7 +89,7 @@ def score_pairs(frames, network, likelihood, scale, config, every: int, gaps, lo
                 {
                     "keyframe": i,
                     "frame": i + g,
-                    "parallax": float(parallax_angle(network_log, relative, config)),
+                    "parallax": float(parallax_angle(weights, relative, config)),
                     "given": pose_score(key, f, f.pose),
                     "refined": scores,
                 }
