@@ -70,7 +70,8 @@ class NetworkPriorSource(PriorSource):
             raise DataError(f"{self.name}: {e}") from None
         if "scale_adaptation" in meta:
             self.scale_name = "adaptive (" + ", ".join(
-                f"{k} {v:.3g}" for k, v in self.scale_model.to_dict().items()
+                f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                for k, v in self.scale_model.to_dict().items()
             ) + ")"
 
     def __call__(self, image, intrinsics: fj.Intrinsics) -> fj.Prior:

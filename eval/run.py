@@ -267,11 +267,12 @@ class _Keyframe:
 
     def add(self, frame: Frame, pose):
         # The photometric volumes share the keyframe's image and pose and the frames they fused, so one
-        # log-likelihood per frame (one cost volume) serves them all (``fj.frame_log_likelihood``).
+        # log-likelihood per frame (one cost volume) serves them all (``fj.frame_log_likelihood``); made
+        # from the fused volume's state, it carries what that volume's scale model reads.
         log_l = self.clock.run(
             "photometric",
             fj.frame_log_likelihood,
-            self.states[PHOTOMETRIC_VOLUMES[0]],
+            self.states["fused"],
             frame.image,
             pose,
             frame.intrinsics,

@@ -53,11 +53,15 @@ class FrameLikelihood(eqx.Module):
     ``fuse_frame`` weighs the evidence of each ray by rho = s^2 / (s^2 + s0^2), s the mean step under the
     volume it fuses into: the weight depends on that volume, the rest of the frame's evidence does not,
     so one ``FrameLikelihood`` serves every volume of a keyframe. ``steps`` None: weight 1. (Shapes
-    (H, W, K) in the mapper; any (..., K) works, e.g. sampled pixels in ``train.calibrate_fusion``.)"""
+    (H, W, K) in the mapper; any (..., K) works, e.g. sampled pixels in ``train.calibrate_fusion``.)
+    ``paper_log_likelihood``: the same frame's untempered -SSD / T (the paper's factor, up to a per-ray
+    constant), which a ``ScaleAdaptation`` with ``evidence="paper"`` estimates the prior's scale from;
+    None where it was not made (such a frame counts with ``log_likelihood`` there)."""
 
     log_likelihood: Float[Array, "*shape K"]
     steps: Float[Array, "*shape K"] | None = None
     parallax_scale: Float[Array, ""] | None = None
+    paper_log_likelihood: Float[Array, "*shape K"] | None = None
 
     def log_likelihood_for(self, probabilities: Float[ArrayLike, "*shape K"]) -> Float[Array, "*shape K"]:
         """rho log l(k): the log-likelihood that fusing into the volume ``probabilities`` multiplies in."""

@@ -29,7 +29,13 @@ from ._extraction import argmax_depth
 from ._image import normalise_image
 from ._likelihood import PAPER_LIKELIHOOD, AbstractLikelihood, FrameLikelihood
 from ._occupancy import warp_distribution
-from ._photometric import masked_ssd, normalised_cost_volume, normalised_cost_volume_and_steps, patch_ssd
+from ._photometric import (
+    masked_photometric_logits,
+    masked_ssd,
+    normalised_cost_volume,
+    normalised_cost_volume_and_steps,
+    patch_ssd,
+)
 from ._pose import AbstractPoseRefinement, NoPoseRefinement, RotationRefinement
 from ._prior import Prior
 from ._scale import FIXED_SCALE, AbstractScaleModel, ScaleEstimate
@@ -46,7 +52,9 @@ class KeyframeState(eqx.Module):
     ``prior_log``: ``likelihood.prior_log`` of the network's distribution ``prior.probabilities`` at the
     scale ``scale.factor``; ``warped_log``: ``likelihood.warped_log`` of the previous keyframe's volume
     warped into this one (0 for none); ``evidence``: the sum of the fused frames' weighted
-    log-likelihoods (its largest value per ray is 0). ``scale`` is the posterior of log s after the
+    log-likelihoods (its largest value per ray is 0). ``scale_evidence``: the sum of the fused frames'
+    untempered log-likelihoods -SSD / T (largest value per ray 0), kept for a scale model that estimates
+    from them (``reads_paper_evidence``; zeros otherwise). ``scale`` is the posterior of log s after the
     frames fused so far, ``scale_prior`` its prior, made from ``scale_sequence``, the sequence's belief
     about its scale before this keyframe (``sequence_scale(state)`` is the belief after it);
     ``likelihood`` and ``scale_model`` are the keyframe's models, which every later call uses.
@@ -62,6 +70,7 @@ class KeyframeState(eqx.Module):
     prior_log: Float[Array, "H W K"]
     warped_log: Float[Array, "H W K"]
     evidence: Float[Array, "H W K"]
+    scale_evidence: Float[Array, "H W K"]
     scale: ScaleEstimate
     scale_prior: ScaleEstimate
     scale_sequence: ScaleEstimate
@@ -172,6 +181,7 @@ def _init_keyframe(image, normalised, pose, prior, config, previous, intrinsics,
         prior_log,
         warped_log,
         evidence,
+        evidence,
         estimate,
         estimate,
         sequence,
@@ -247,7 +257,14 @@ def _frame_cost_volume(state, keyframe_normalised, reference_normalised, pose, i
 
 
 def _likelihood_of_ssd(state, masked, steps, config):
-    return state.likelihood.frame(masked, steps, state.frames_fused, config)
+    """The frame's ``FrameLikelihood`` under the keyframe's model, with the untempered -SSD / T beside it
+    where the keyframe's scale model reads it (one (H, W, K) pass more, only then)."""
+    frame = state.likelihood.frame(masked, steps, state.frames_fused, config)
+    if not (state.scale_model.adapts and state.scale_model.reads_paper_evidence):
+        return frame
+    return FrameLikelihood(
+        frame.log_likelihood, frame.steps, frame.parallax_scale, masked_photometric_logits(masked, config)
+    )
 
 
 def _no_information_for_nan(log_l: Float[Array, "*shape K"]) -> Float[Array, "*shape K"]:
@@ -276,19 +293,32 @@ def _fused(state, likelihood, config, *, finite: bool = False):
     log_l = likelihood.log_likelihood_for(state.probabilities)
     if not finite:
         log_l = _no_information_for_nan(log_l)
-    evidence = state.evidence + log_l
-    evidence = evidence - jax.lax.stop_gradient(jnp.max(evidence, axis=-1, keepdims=True))
-    scale, prior_log = state.scale, state.prior_log
+    evidence = _accumulated(state.evidence, log_l)
+    scale, prior_log, scale_evidence = state.scale, state.prior_log, state.scale_evidence
     if state.scale_model.adapts:
+        source = evidence
+        if state.scale_model.reads_paper_evidence:
+            # A frame made without its untempered term (a plain volume) counts with its own.
+            paper = likelihood.paper_log_likelihood
+            paper = likelihood.log_likelihood if paper is None else paper
+            scale_evidence = _accumulated(scale_evidence, paper if finite else _no_information_for_nan(paper))
+            source = scale_evidence
         scale = state.scale_model.estimate(
-            _network_distribution(state.prior), evidence, state.scale_prior, config
+            _network_distribution(state.prior), source, state.scale_prior, config
         )
         prior_log = _scaled_prior_log(state.prior, scale, state.likelihood, state.scale_model, config)
+    volume = _volume(prior_log, state.warped_log, evidence)
     return eqx.tree_at(
-        lambda s: (s.probabilities, s.frames_fused, s.evidence, s.scale, s.prior_log),
+        lambda s: (s.probabilities, s.frames_fused, s.evidence, s.scale_evidence, s.scale, s.prior_log),
         state,
-        (_volume(prior_log, state.warped_log, evidence), state.frames_fused + 1, evidence, scale, prior_log),
+        (volume, state.frames_fused + 1, evidence, scale_evidence, scale, prior_log),
     )
+
+
+def _accumulated(total, log_l):
+    """total + log_l with its largest value per ray taken out (a per-ray constant: safe to exponentiate)."""
+    total = total + log_l
+    return total - jax.lax.stop_gradient(jnp.max(total, axis=-1, keepdims=True))
 
 
 @jit
@@ -427,10 +457,12 @@ def frame_log_likelihood(
     Its log l(k) is, up to a per-ray constant (fusion renormalises each ray), -SSD_k / T with the
     neutral value for invalid bins, or with a ``FusionCalibration`` the weighted mixture
     w_n log((1 - eps) softmax(-SSD / T) + eps / K), with the parallax per bin for the weight rho that
-    ``fuse_frame`` applies. It depends on the state only through the keyframe's image, pose and
-    likelihood model and the count n of frames it has fused: volumes of one keyframe that fused the same
-    frames (the ablations of ``python -m eval``) can share it, one cost volume per frame instead of one
-    per volume."""
+    ``fuse_frame`` applies, and, where the keyframe's scale model reads it (``evidence="paper"``), the
+    untempered -SSD / T beside it (``paper_log_likelihood``). It depends on the state only through the
+    keyframe's image, pose, likelihood model and scale model and the count n of frames it has fused:
+    volumes of one keyframe that fused the same frames (the ablations of ``python -m eval``) can share
+    it, one cost volume per frame
+    instead of one per volume."""
     return _frame_log_likelihood(
         *_checked_frame(state, image, world_from_camera, intrinsics, config, keyframe_intrinsics)
     )
@@ -450,6 +482,8 @@ def fuse_frame(
         check_array(likelihood.log_likelihood, "likelihood.log_likelihood", shape=shape)
         if likelihood.steps is not None:
             check_array(likelihood.steps, "likelihood.steps", shape=shape)
+        if likelihood.paper_log_likelihood is not None:
+            check_array(likelihood.paper_log_likelihood, "likelihood.paper_log_likelihood", shape=shape)
     else:
         likelihood = check_array(likelihood, "likelihood", shape=shape)
     return _fuse_frame(state, likelihood, config)

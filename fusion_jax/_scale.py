@@ -169,6 +169,10 @@ def _evidence_alone(prior: ScaleEstimate, posterior: ScaleEstimate) -> tuple[Arr
     return jnp.where(precision > 0, mean, prior.mean), precision
 
 
+# ScaleAdaptation.evidence: the volume's own frame evidence, or the paper's untempered -SSD / T.
+EVIDENCE_MODELS = ("volume", "paper")
+
+
 class AbstractScaleModel(eqx.Module):
     """How a keyframe's prior gets its scale. The sequence has a belief about its scale (``initial``
     before any keyframe, ``update_sequence`` after each); a keyframe's prior on its t = log s is
@@ -199,6 +203,12 @@ class AbstractScaleModel(eqx.Module):
         """False when the scale is fixed: the mapper then never rebuilds the prior."""
         return True
 
+    @property
+    def reads_paper_evidence(self) -> bool:
+        """True when ``estimate`` reads the frames' untempered -SSD / T (the mapper keeps their sum
+        apart, ``KeyframeState.scale_evidence``), False when it reads the volume's own evidence."""
+        return False
+
 
 class FixedScale(AbstractScaleModel):
     """The paper's prior: the network's scale as it is (s = 1, no estimate)."""
@@ -225,8 +235,18 @@ class ScaleAdaptation(AbstractScaleModel):
     camera and a scene keep, and each keyframe's t = c + u, u ~ N(0, ``keyframe_std``^2) (the network's
     error differs from view to view); ``evidence_weight`` is eta. The sequence's belief about c gathers
     every finished keyframe's evidence (a conjugate Gaussian update with the keyframe's evidence alone,
-    ``update_sequence``), so it settles as the sequence goes on instead of drifting. Float leaves (a fit
-    never recompiles); ``grid_size``, ``levels`` and ``ray_stride`` are static."""
+    ``update_sequence``), so it settles as the sequence goes on instead of drifting.
+
+    ``evidence``: which sum of the frames' log-likelihoods E the estimate reads. "volume": the one the
+    volume fuses (the keyframe's likelihood model: with a calibration, tempered, outlier-robust and
+    discounted frame by frame, w (n + 1)^-beta); "paper": every frame's untempered -SSD / T, each frame
+    counted fully. A calibration that discounts later frames steeply (fitted for the NLL of correlated
+    frames' depth evidence) hears little from the frames with the widest baselines, which tell the
+    scale most; the scale estimate has its own weight eta for the frames' correlation instead.
+    ``python -m train.calibrate_scale`` fits eta for both and keeps the better on non-TUM data.
+
+    Float leaves (a fit never recompiles); ``grid_size``, ``levels``, ``ray_stride`` and ``evidence``
+    are static."""
 
     prior_std: Float[Array, ""]
     keyframe_std: Float[Array, ""]
@@ -234,16 +254,33 @@ class ScaleAdaptation(AbstractScaleModel):
     grid_size: int = eqx.field(static=True)
     levels: int = eqx.field(static=True)
     ray_stride: int = eqx.field(static=True)
+    evidence: str = eqx.field(static=True)
 
     def __init__(
-        self, prior_std=0.3, keyframe_std=0.2, evidence_weight=10.0, grid_size=11, levels=3, ray_stride=6
+        self,
+        prior_std=0.3,
+        keyframe_std=0.2,
+        evidence_weight=10.0,
+        grid_size=11,
+        levels=3,
+        ray_stride=6,
+        evidence="volume",
     ):
+        if evidence not in EVIDENCE_MODELS:
+            raise ValueError(
+                f"ScaleAdaptation.evidence: one of {', '.join(EVIDENCE_MODELS)}, got {evidence!r}"
+            )
         self.prior_std = jnp.asarray(prior_std, jnp.float32)
         self.keyframe_std = jnp.asarray(keyframe_std, jnp.float32)
         self.evidence_weight = jnp.asarray(evidence_weight, jnp.float32)
         self.grid_size = int(grid_size)
         self.levels = int(levels)
         self.ray_stride = int(ray_stride)
+        self.evidence = str(evidence)
+
+    @property
+    def reads_paper_evidence(self) -> bool:
+        return self.evidence == "paper"
 
     def initial(self):
         return ScaleEstimate(0.0, self.prior_std)
@@ -278,24 +315,32 @@ class ScaleAdaptation(AbstractScaleModel):
             ray_stride=self.ray_stride,
         )
 
-    def to_dict(self) -> dict[str, float]:
+    def to_dict(self) -> dict[str, float | str]:
         return {
             "prior_std": float(self.prior_std),
             "keyframe_std": float(self.keyframe_std),
             "evidence_weight": float(self.evidence_weight),
+            "evidence": self.evidence,
         }
 
     @classmethod
     def from_dict(cls, values: dict) -> ScaleAdaptation:
         """The inverse of ``to_dict`` (a checkpoint's metadata); ValueError on an unknown or bad value."""
-        known = {"prior_std", "keyframe_std", "evidence_weight"}
+        known = {"prior_std", "keyframe_std", "evidence_weight", "evidence"}
         unknown = set(values) - known
         if unknown:
             raise ValueError(f"unknown scale-adaptation fields: {', '.join(sorted(unknown))}")
+        values = dict(values)
+        # A checkpoint fitted before the field existed read the volume's evidence.
+        evidence = values.pop("evidence", "volume")
+        if evidence not in EVIDENCE_MODELS:
+            raise ValueError(
+                f"scale adaptation evidence must be one of {', '.join(EVIDENCE_MODELS)}, got {evidence!r}"
+            )
         for k, v in values.items():
             if not float(v) > 0:
                 raise ValueError(f"scale adaptation {k} must be > 0, got {v}")
-        return cls(**{k: float(v) for k, v in values.items()})
+        return cls(**{k: float(v) for k, v in values.items()}, evidence=evidence)
 
 
 FIXED_SCALE = FixedScale()  # the mapper's default

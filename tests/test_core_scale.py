@@ -209,3 +209,56 @@ def test_bad_scale_arguments_are_one_clear_error():
         fj.ScaleAdaptation.from_dict({"evidence_weight": 0.0})
     with pytest.raises(ValueError, match="unknown scale-adaptation fields: bogus"):
         fj.ScaleAdaptation.from_dict({"bogus": 1.0})
+    with pytest.raises(ValueError, match="evidence must be one of volume, paper, got 'raw'"):
+        fj.ScaleAdaptation.from_dict({"evidence": "raw"})
+    with pytest.raises(ValueError, match="ScaleAdaptation.evidence: one of volume, paper"):
+        fj.ScaleAdaptation(evidence="tempered")
+
+
+def test_scale_adaptation_round_trips_through_its_dict():
+    adapt = fj.ScaleAdaptation(prior_std=0.25, keyframe_std=0.1, evidence_weight=300.0, evidence="paper")
+    back = fj.ScaleAdaptation.from_dict(adapt.to_dict())
+    assert back.to_dict() == adapt.to_dict()
+    assert back.evidence == "paper"
+    # A checkpoint fitted before the field existed read the volume's evidence.
+    assert fj.ScaleAdaptation.from_dict({"prior_std": 0.2}).evidence == "volume"
+
+
+def test_paper_evidence_estimates_from_the_untempered_frames_and_the_volume_keeps_its_own():
+    """With evidence="paper" the scale is estimated from the sum of the frames' -SSD / T, counted fully,
+    while the volume still fuses the calibration's tempered, discounted evidence."""
+    img, ref, k = _keyframe_pair()
+    net, _ = _scene(1.0)
+    prior = fj.Prior(net, jnp.zeros((12, 16, 3)), jnp.zeros((12, 16)))
+    calibration = fj.FusionCalibration(
+        prior_temperature=1.7, photometric_temperature=1.5, frame_discount=1.5, photometric_outlier_weight=0.1
+    )
+    states = {
+        evidence: fj.init_keyframe(
+            img,
+            np.eye(4),
+            prior,
+            CFG,
+            calibration=calibration,
+            scale=fj.ScaleAdaptation(prior_std=0.4, evidence_weight=50.0, ray_stride=1, evidence=evidence),
+        )
+        for evidence in ("volume", "paper")
+    }
+    paper = fj.init_keyframe(img, np.eye(4), prior, CFG)  # the paper's model: its evidence is -SSD / T
+    shared = states["paper"]
+    for pose in (look_pose([0.05, 0, 0]), look_pose([0.1, 0.02, 0]), look_pose([0.14, -0.02, 0])):
+        states = {e: fj.add_frame(s, ref, pose, k, CFG) for e, s in states.items()}
+        paper = fj.add_frame(paper, ref, pose, k, CFG)
+        # The two halves of add_frame give the same state (the shared frame carries the untempered term).
+        shared = fj.fuse_frame(shared, fj.frame_log_likelihood(shared, ref, pose, k, CFG), CFG)
+    s = states["paper"]
+    np.testing.assert_allclose(np.asarray(s.scale_evidence), np.asarray(paper.evidence), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(s.evidence), np.asarray(states["volume"].evidence), atol=1e-6)
+    want = fj.estimate_prior_scale(
+        net, paper.evidence, s.scale_prior, CFG, evidence_weight=50.0, ray_stride=1
+    )
+    assert float(s.scale.mean) == pytest.approx(float(want.mean), abs=1e-4)
+    assert float(s.scale.std) == pytest.approx(float(want.std), abs=1e-4)
+    assert abs(float(s.scale.mean) - float(states["volume"].scale.mean)) > 1e-3
+    assert float(shared.scale.mean) == pytest.approx(float(s.scale.mean), abs=1e-5)
+    np.testing.assert_allclose(np.asarray(shared.probabilities), np.asarray(s.probabilities), atol=1e-6)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import fusion_jax as fj
-from train.calibrate_scale import GRID, _load_tables, _save_tables, data_term, replay, score
+from train.calibrate_scale import EVIDENCE, GRID, _load_tables, _save_tables, data_term, replay, score
 
 CFG = fj.FusionConfig(width=16, height=12)
 
@@ -54,10 +54,16 @@ def test_data_term_matches_the_estimator_and_tables_round_trip(tmp_path):
     want = fj.scale_log_posterior(GRID[:5], p, e, prior, CFG, evidence_weight=1.0)
     np.testing.assert_allclose(d[:5], np.asarray(want), rtol=1e-5, atol=1e-5)
     gt = np.linspace(0.5, 3.0, 30).astype(np.float32)
-    tables = {"src one": [{"name": "k0", "frames_fused": 3, "oracle": 0.1, "p": p, "evidence": e, "gt": gt}]}
+    raw = rng.normal(size=(30, 64)).astype(np.float32)
+    k0 = {"name": "k0", "frames_fused": 3, "oracle": 0.1, "p": p, "evidence": e, "raw": raw, "gt": gt}
+    tables = {"src one": [k0]}
     path = tmp_path / "tables.npz"
     _save_tables(path, tables)
     back = _load_tables(path)
     assert list(back) == ["src one"] and back["src one"][0]["oracle"] == pytest.approx(0.1)
     np.testing.assert_array_equal(back["src one"][0]["p"], p)
     np.testing.assert_array_equal(back["src one"][0]["gt"], gt)
+    # Each evidence model's table comes back as itself (the fit reads them by EVIDENCE's names).
+    for model, key in EVIDENCE.items():
+        np.testing.assert_array_equal(back["src one"][0][key], k0[key], err_msg=model)
+    assert EVIDENCE["volume"] == "evidence" and EVIDENCE["paper"] == "raw"

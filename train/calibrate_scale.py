@@ -9,10 +9,13 @@ keyframe's evidence. They are fitted where the truth is known and TUM is not: th
 ``--unseen-network``, another checkpoint of the lineage on a whole scene it never saw, as a user's scene
 is).
 
-1. Each source is mapped as ``make eval`` maps it (the keyframe policy, the checkpoint's likelihood
-   calibration, a provisional ``ScaleAdaptation()`` for the volumes' parallax weights). At the end of
-   each keyframe its network distribution and fused evidence are kept at the rays the estimator samples
-   (every ``--stride``-th in each direction; ``--cache`` stores them for a rerun), with the oracle
+1. Each source is mapped as ``make eval`` maps it (the keyframe policy, each frame's pose refined
+   against its keyframe with ``fj.refine_pose``, the checkpoint's likelihood calibration, a provisional
+   ``ScaleAdaptation()`` for the volumes' parallax weights). At the end of each keyframe its network
+   distribution and its fused evidence under both of the estimator's evidence models (the
+   calibration's, which the volume fuses, and the paper's untempered -SSD / T of every frame:
+   ``ScaleAdaptation.evidence``) are kept at the rays the estimator samples (every ``--stride``-th in
+   each direction; ``--cache`` stores them for a rerun), with the oracle
    t* = log(median GT depth / median network expected depth) (ground truth is read here, to fit; the
    method never reads it).
 2. Each keyframe's data term D(t) = mean over rays of log sum_k q_t(k) L(k) is tabulated on a dense grid
@@ -22,7 +25,8 @@ is).
    grid: posterior_k(t) proportional to exp(eta D_k(t)) N(t; c_k, var_k + sigma_u^2), then the
    sequence's belief (c, var) updated with the keyframe's evidence alone (``replay``).
    The score is the mean log predictive density of t* under each keyframe's posterior
-   N(mean_k, std_k^2), each source counted once. sigma_0 is the root mean square of the sequences' mean
+   N(mean_k, std_k^2), each source counted once. Both evidence models are fitted; the better scored
+   is stored (with q the network's own distribution). sigma_0 is the root mean square of the sequences' mean
    t* over the unseen-scene sources (all sources when there are none): a new scene's scale error.
 
 The tables depend on the provisional volumes only through the parallax weights rho and the keyframe
@@ -33,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import itertools
 import json
 import sys
 import time
@@ -50,6 +55,8 @@ from .calibrate_fusion import current_metadata, load_inputs
 
 GRID = np.linspace(-np.log(4.0), np.log(4.0), 161)
 ETAS = np.geomspace(1.0, 3000.0, 22)
+# The estimator's evidence models (``ScaleAdaptation.evidence``) and the table each one's evidence is in.
+EVIDENCE = {"volume": "evidence", "paper": "raw"}
 KEYFRAME_STDS = np.array([0.02, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4])
 
 
@@ -71,11 +78,14 @@ def data_term(probabilities, evidence, config, likelihood) -> np.ndarray:
 
 
 def map_source(frames, network: PriorNetwork, likelihood, config, stride: int, log) -> list[dict]:
-    """Map ``frames`` with the eval's keyframe policy; per finished keyframe: its network distribution
-    and evidence at every ``stride``-th ray in each direction (as the estimator samples them) and t*."""
+    """Map ``frames`` as ``make eval`` does (the keyframe policy, each frame's pose refined against its
+    keyframe by ``fj.refine_pose`` before it is tested and fused); per finished keyframe: its network
+    distribution, its fused evidence under each of the estimator's evidence models (``EVIDENCE``: the
+    calibration's, which the volume fuses, and the paper's untempered -SSD / T of every frame) at every
+    ``stride``-th ray in each direction (as the estimator samples them), and t*."""
     provisional = fj.ScaleAdaptation()
     out = []
-    state, kf = None, None
+    state, raw, kf = None, None, None
 
     def finish():
         if state is None or int(state.frames_fused) < 1:
@@ -87,26 +97,40 @@ def map_source(frames, network: PriorNetwork, likelihood, config, stride: int, l
             return
         oracle = float(np.log(np.median(gt[ok]) / np.median(net[ok])))
         p = state.prior.probabilities / jnp.sum(state.prior.probabilities, -1, keepdims=True)
+
+        def rays(x):
+            return np.asarray(x[::stride, ::stride]).reshape(-1, config.num_bins)
+
         out.append(
             {
                 "name": kf.name,
                 "frames_fused": int(state.frames_fused),
                 "oracle": oracle,
-                "p": np.asarray(p[::stride, ::stride]).reshape(-1, config.num_bins),
-                "evidence": np.asarray(state.evidence[::stride, ::stride]).reshape(-1, config.num_bins),
+                "p": rays(p),
+                "evidence": rays(state.evidence),
+                "raw": rays(raw.evidence),
                 "gt": np.asarray(gt[::stride, ::stride], np.float32).reshape(-1),
             }
         )
 
+    def fuse(f, pose):
+        # The raw chain fuses the same frames at the same poses with the paper's likelihood: its
+        # evidence is the sum of the frames' -SSD / T.
+        return (
+            fj.add_frame(state, f.image, pose, f.intrinsics, config),
+            fj.add_frame(raw, f.image, pose, f.intrinsics, config),
+        )
+
     for i, f in enumerate(frames):
-        if state is not None and int(state.frames_fused) >= 1:
-            fraction = fj.inlier_fraction(state, f.image, f.pose, f.intrinsics, config)
-            if not fj.needs_new_keyframe(fraction, config):
-                state = fj.add_frame(state, f.image, f.pose, f.intrinsics, config)
+        if state is not None:
+            pose = fj.refine_pose(state, f.image, f.pose, f.intrinsics, config)
+            if int(state.frames_fused) < 1:
+                state, raw = fuse(f, pose)
                 continue
-        elif state is not None:
-            state = fj.add_frame(state, f.image, f.pose, f.intrinsics, config)
-            continue
+            fraction = fj.inlier_fraction(state, f.image, pose, f.intrinsics, config)
+            if not fj.needs_new_keyframe(fraction, config):
+                state, raw = fuse(f, pose)
+                continue
         finish()
         prior = network.predict(f.image, f.intrinsics)
         state = fj.init_keyframe(
@@ -119,6 +143,7 @@ def map_source(frames, network: PriorNetwork, likelihood, config, stride: int, l
             calibration=likelihood,
             scale=provisional,
         )
+        raw = fj.init_keyframe(f.image, f.pose, prior, config)
         kf = f
         if i % 50 == 0:
             log(f"  frame {i}/{len(frames)} {time.strftime('%H:%M:%S')}")
@@ -206,6 +231,7 @@ def _save_tables(path: Path, tables: dict[str, list[dict]]) -> None:
     for i, (name, kfs) in enumerate(tables.items()):
         for j, k in enumerate(kfs):
             arrays[f"p_{i}_{j}"], arrays[f"e_{i}_{j}"], arrays[f"g_{i}_{j}"] = k["p"], k["evidence"], k["gt"]
+            arrays[f"r_{i}_{j}"] = k["raw"]
             index.append([name, k["name"], k["frames_fused"], k["oracle"]])
     with atomic_file(path) as tmp:
         with open(tmp, "wb") as f:
@@ -225,6 +251,7 @@ def _load_tables(path: Path) -> dict[str, list[dict]]:
                 "oracle": oracle,
                 "p": z[f"p_{i}_{j}"],
                 "evidence": z[f"e_{i}_{j}"],
+                "raw": z[f"r_{i}_{j}"],
                 **({"gt": z[f"g_{i}_{j}"]} if f"g_{i}_{j}" in z else {}),
             }
         )
@@ -274,19 +301,29 @@ def main(argv=None) -> int:
     sigma0 = float(np.sqrt(np.mean([np.mean([k["oracle"] for k in tables[n]]) ** 2 for n in unseen_names])))
     sigma0 = max(sigma0, 0.05)
     # The estimator's q_t: the network's own distribution (what ScaleAdaptation uses), and for
-    # comparison the tempered prior of the likelihood calibration.
-    variants = {"network": fj.PaperLikelihood(), "calibrated prior": likelihood}
+    # comparison the tempered prior of the likelihood calibration; its evidence: the calibration's (what
+    # the volume fuses) or the paper's untempered frames (ScaleAdaptation.evidence).
+    priors = {"network": fj.PaperLikelihood(), "calibrated prior": likelihood}
     fits = {}
-    for label, model in variants.items():
+    for (q, model), evidence in itertools.product(priors.items(), EVIDENCE):
+        label = f"q {q}, evidence {evidence}"
         data = {
-            n: [data_term(k["p"], k["evidence"], config, model) for k in kfs] for n, kfs in tables.items()
+            n: [data_term(k["p"], k[EVIDENCE[evidence]], config, model) for k in kfs]
+            for n, kfs in tables.items()
         }
         grid = {(eta, u): score(tables, data, eta, sigma0, u) for eta in ETAS for u in KEYFRAME_STDS}
         (eta, sigma_u), best = max(grid.items(), key=lambda kv: kv[1]["log_predictive"])
-        fits[label] = {"eta": eta, "sigma_u": sigma_u, "best": best, "grid": grid, "data": data}
+        fits[label] = {
+            "q": q,
+            "evidence": evidence,
+            "eta": eta,
+            "sigma_u": sigma_u,
+            "best": best,
+            "grid": grid,
+            "data": data,
+        }
         log(
-            f"q = {label}: eta {eta:.3g}, keyframe std {sigma_u:.3g}: "
-            f"log predictive {best['log_predictive']:.3f}"
+            f"{label}: eta {eta:.3g}, keyframe std {sigma_u:.3g}: log predictive {best['log_predictive']:.3f}"
         )
         for name, v in best["per_source"].items():
             log(
@@ -294,9 +331,12 @@ def main(argv=None) -> int:
                 f"{v['rms_log_error_unadapted']:.3f}), mean error {v['mean_log_error']:+.3f}, "
                 f"correlation {v['correlation']:.2f}"
             )
-    chosen = fits["network"]
+    # q stays the network's own (ScaleAdaptation.estimate says why); the evidence is the better scored.
+    chosen = max((f for f in fits.values() if f["q"] == "network"), key=lambda f: f["best"]["log_predictive"])
     eta, sigma_u, best, data = chosen["eta"], chosen["sigma_u"], chosen["best"], chosen["data"]
-    fitted = fj.ScaleAdaptation(prior_std=sigma0, keyframe_std=sigma_u, evidence_weight=eta)
+    fitted = fj.ScaleAdaptation(
+        prior_std=sigma0, keyframe_std=sigma_u, evidence_weight=eta, evidence=chosen["evidence"]
+    )
     fixed = score(tables, data, 1e-9, 1e-3, 1e-3)  # no adaptation: every posterior at t = 0
     log(f"stored {fitted.to_dict()}")
     estimates = {n: replay(data[n], eta, sigma0, sigma_u) for n in tables}
@@ -322,6 +362,8 @@ def main(argv=None) -> int:
         "sigma0_from": unseen_names,
         "variants": {
             label: {
+                "q": f["q"],
+                "evidence": f["evidence"],
                 "evidence_weight": float(f["eta"]),
                 "keyframe_std": float(f["sigma_u"]),
                 "score": f["best"],
