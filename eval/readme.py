@@ -312,12 +312,14 @@ def scale_section(c: dict) -> list[str]:
         *provenance_lines("scale_calibration.json", c),
         f"Fitted on {', '.join(c['score']['per_source'])} (never TUM): sigma_0 = {f['prior_std']:.3f} (from "
         f"{', '.join(c['sigma0_from'])}), keyframe_std sigma_u = {f['keyframe_std']:.3g}, "
-        f"evidence_weight eta = {f['evidence_weight']:.3g}. Per source, the estimated log scale of each "
-        "keyframe against the "
-        "oracle log(median GT / median network depth), for the stored estimator (q = the network's own "
-        "distribution) and the compared one (q = the calibration's tempered prior):",
+        f"evidence_weight eta = {f['evidence_weight']:.3g}, evidence: {f.get('evidence', 'volume')}. "
+        "Per source, the estimated log scale of each keyframe against the oracle log(median GT / median "
+        "network depth), for each estimator compared: q the network's own distribution (the stored kind) "
+        "or the calibration's tempered prior, and the evidence the volume fuses (`volume`) or every "
+        "frame's untempered -SSD / T (`paper`); the stored one is the best-scored with q the network's:",
         "",
-        "| source | keyframes | q | RMS log error | unadapted | mean error | correlation | log predictive |",
+        "| source | keyframes | estimator | RMS log error | unadapted | mean error | correlation | "
+        "log predictive |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for label, v in c["variants"].items():
