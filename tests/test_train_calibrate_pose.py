@@ -39,6 +39,7 @@ def test_the_default_is_the_recorded_fit():
     assert default.max_parallax == pytest.approx(fitted["max_parallax"], rel=1e-6)
     assert default.parallax_std == pytest.approx(fitted["parallax_std"], rel=1e-6)
     assert default.weights == fitted["weights"]
+    assert default.rounds == fitted["rounds"]
     assert fitted["variant"] in record["variants"]
     assert record["command"].startswith("python -m train.calibrate_pose")
     assert "tum" not in " ".join(record["per_source"]).lower()

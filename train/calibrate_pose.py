@@ -12,9 +12,10 @@ For keyframe/frame pairs of the calibration sources (the held-out frames of Holo
 the two normalised images warped with the keyframe's ground-truth depth: the photometric consistency
 of the pose, read from ground truth, on training data only. Each pair is scored at its given pose and
 at the refined one; the fitted threshold minimises the mean score of "refine below the threshold,
-keep the given pose above it" over all pairs. The report (``--report``) also compares the alignment's
-weights (the network's distribution, which the mapper uses, against the calibration's tempered prior)
-and gives the scores per source; ``fj.RotationRefinement``'s default ``max_parallax`` is the fitted
+keep the given pose above it" over all pairs. The report (``--report``) compares the alignment's
+variants (``VARIANTS``: its weights, the network's distribution or the calibration's tempered prior; its
+prior about the axis z x t; one or two rounds of its search), the lowest fitted score chosen, and gives
+the scores per source; ``fj.RotationRefinement``'s default ``max_parallax`` is the fitted
 value (a test checks they agree).
 """
 
@@ -54,12 +55,14 @@ def pose_score(keyframe, frame, world_from_frame) -> float:
 
 
 # The alignment's variants compared (each with the search always run): its weights q (the network's own
-# distribution, or the calibration's tempered prior) and the prior width about the axis z x t (held
-# tight, or as loose as about the other axes).
+# distribution, or the calibration's tempered prior), the prior width about the axis z x t (held
+# tight, or as loose as about the other axes), and the search's grid rounds (two, or one: half the
+# objective evaluations, 21 instead of 41, for a coarser minimum).
 VARIANTS = {
-    f"{weights} weights, {label}": (weights, std)
+    f"{weights} weights, {label}" + ("" if rounds == 2 else f", {rounds} round"): (weights, std, rounds)
     for weights in ("network", "prior")
     for label, std in (("held", 0.0003), ("free", 0.0175))
+    for rounds in (2, 1)
 }
 
 
@@ -67,8 +70,10 @@ def score_pairs(frames, network, likelihood, scale, config, every: int, gaps, lo
     """One row per (keyframe, keyframe + gap): its parallax angle, the score of the given pose and of
     each variant's refined pose."""
     refiners = {
-        name: fj.RotationRefinement(max_parallax=float("inf"), parallax_std=std, weights=weights)
-        for name, (weights, std) in VARIANTS.items()
+        name: fj.RotationRefinement(
+            max_parallax=float("inf"), parallax_std=std, weights=weights, rounds=rounds
+        )
+        for name, (weights, std, rounds) in VARIANTS.items()
     }
     rows = []
     for i in range(0, len(frames) - max(gaps), every):
@@ -176,10 +181,16 @@ def main(argv=None) -> int:
     fits = {v: fit_threshold(rows, v) for v in VARIANTS}
     variant = min(fits, key=lambda v: fits[v][1])
     threshold = fits[variant][0]
-    weights, std = VARIANTS[variant]
+    weights, std, rounds = VARIANTS[variant]
     report = {
         **record,
-        "fitted": {"variant": variant, "weights": weights, "parallax_std": std, "max_parallax": threshold},
+        "fitted": {
+            "variant": variant,
+            "weights": weights,
+            "parallax_std": std,
+            "rounds": rounds,
+            "max_parallax": threshold,
+        },
         "variants": {
             v: {"max_parallax": t, "mean_fitted": m, "overall": summary(rows, v, t)}
             for v, (t, m) in fits.items()
