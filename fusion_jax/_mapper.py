@@ -28,7 +28,7 @@ from ._config import FusionConfig
 from ._extraction import argmax_depth
 from ._image import normalise_image
 from ._likelihood import PAPER_LIKELIHOOD, AbstractLikelihood, FrameLikelihood
-from ._occupancy import warp_distribution
+from ._occupancy import distribution_to_occupancy, occupancy_to_distribution, warp_occupancy
 from ._photometric import (
     masked_photometric_logits,
     masked_ssd,
@@ -160,15 +160,33 @@ def _volume(prior_log, warped_log, evidence):
     return jax.nn.softmax(prior_log + warped_log + evidence, axis=-1)
 
 
+# ``warp_distribution`` in three compilations, apart from the new keyframe's factors: compiled as one
+# program with them, XLA:CPU started a warped keyframe 2.8-3.2x slower (246-281 ms against 86-88 ms at
+# 256x192x64 with the shipped calibration; scratch timing at c467a87), and ``make eval`` starts two
+# warped volumes per keyframe. The values are the same to float rounding (4e-7).
+_to_occupancy = jit(distribution_to_occupancy)
+_from_occupancy = jit(occupancy_to_distribution)
+
+
 @jit
-def _init_keyframe(image, normalised, pose, prior, config, previous, intrinsics, likelihood, scale, sequence):
+def _warped_occupancy(occupancy, intrinsics, world_from_new, world_from_old, config):
+    return warp_occupancy(occupancy, intrinsics, relative_pose(world_from_new, world_from_old), config)
+
+
+def _warped_previous(previous: KeyframeState, intrinsics, pose, config):
+    """``warp_distribution`` of the previous keyframe's volume into the new keyframe at ``pose``."""
+    occupancy = _to_occupancy(previous.probabilities)
+    occupancy = _warped_occupancy(occupancy, intrinsics, pose, previous.world_from_keyframe, config)
+    return _from_occupancy(occupancy, config)
+
+
+@jit
+def _init_keyframe(image, normalised, pose, prior, config, warped, likelihood, scale, sequence):
     estimate = scale.keyframe_prior(sequence)
     prior_log = _scaled_prior_log(prior, estimate, likelihood, scale, config)
-    if previous is None:
+    if warped is None:
         warped_log = jnp.zeros_like(prior_log)
     else:
-        old_from_new = relative_pose(pose, previous.world_from_keyframe)
-        warped = warp_distribution(previous.probabilities, intrinsics, old_from_new, config)
         warped_log = likelihood.warped_log(warped, config)
     evidence = jnp.zeros_like(prior_log)
     return KeyframeState(
@@ -225,9 +243,8 @@ def init_keyframe(
     if scale_sequence is None:
         scale_sequence = scale.initial() if previous is None else sequence_scale(previous)
     sequence = _check_estimate(scale_sequence, "scale_sequence")
-    return _init_keyframe(
-        image, _normalise(image), pose, prior, config, previous, intrinsics, likelihood, scale, sequence
-    )
+    warped = None if previous is None else _warped_previous(previous, intrinsics, pose, config)
+    return _init_keyframe(image, _normalise(image), pose, prior, config, warped, likelihood, scale, sequence)
 
 
 @jit

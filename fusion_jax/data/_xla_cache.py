@@ -48,7 +48,9 @@ def enable_persistent_cache() -> Path | None:
         )
         return None
     jax.config.update("jax_compilation_cache_dir", str(path))
-    # Cache every program that took a measurable time to compile (JAX's default skips those under 1 s,
-    # most of ours: each is 0.1-1 s, but there are 150 of them).
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+    # Cache every program (JAX's default skips those under 1 s, most of ours). Even the ones that compile
+    # in under 0.1 s pay off: a synthetic `python -m eval` has about 140 of them, which took 3.0 s to
+    # compile and 0.2 s to read back, so a warm run took 21.4-22.8 s instead of 23.4-24.7 s with a 0.1 s
+    # threshold (scratch timing at c467a87, 2 warm runs each), for 0.5 MB more cache.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return path
