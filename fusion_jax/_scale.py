@@ -48,7 +48,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._bins import scale_depth_distribution
 from ._config import FusionConfig
-from ._likelihood import PAPER_LIKELIHOOD, AbstractLikelihood
+from ._likelihood import PAPER_LIKELIHOOD, AbstractLikelihood, PaperLikelihood
 
 
 class ScaleEstimate(eqx.Module):
@@ -94,16 +94,62 @@ def scale_log_posterior(
 
 
 def _log_posterior(ts, p, e, prior, likelihood, weight, config):
-    # The evidence's own per-ray constant does not depend on t: remove it for a safe logsumexp.
-    e = e - jax.lax.stop_gradient(jnp.max(e, axis=-1, keepdims=True))
     sigma = jnp.maximum(prior.std, 1e-6)
+    return weight * _data_term(p, e, likelihood, config)(ts) - 0.5 * jnp.square((ts - prior.mean) / sigma)
+
+
+def _data_term(p, e, likelihood, config):
+    """t -> D(t) = mean over rays of log sum_k q_t(k) L(k) (up to a constant), for a vector of t.
+
+    For the paper's prior (q_t the shifted network distribution itself) through a table of shifts,
+    computed once for every t: scale_depth_distribution moves bin i's mass to clip(i + s), s = t / Delta
+    bins, split linearly between its two neighbours, so with s = j + f (j an integer, 0 <= f < 1)
+
+        sum_k q_t(k) L(k) = (1 - f) C(j) + f C(j + 1),   C(j) = sum_i p(i) L(clip(i + j, 0, K - 1)),
+
+    and the K x K shift matrix is never built per t (12 ms a frame on the 2-core machine for the 33
+    points of ``estimate_prior_scale``'s grids; the table costs 2-3 ms). The paper prior's floor at
+    ``config.probability_floor`` phi enters as phi sum_k L(k), which keeps each ray's term above
+    log phi as the floored q does. Other likelihood models (e.g. the calibration's tempered prior) are
+    evaluated point by point."""
+    # The evidence's own per-ray constant does not depend on t: remove it for a safe exponential.
+    e = e - jax.lax.stop_gradient(jnp.max(e, axis=-1, keepdims=True))
+    delta = (jnp.log(config.max_depth) - jnp.log(config.min_depth)) / config.num_bins
+    if isinstance(likelihood, PaperLikelihood):
+        table, total = _shift_table(p, jnp.exp(e))
+        k = p.shape[-1]
+
+        def paper(ts):
+            s = ts / delta
+            j = jnp.floor(s)
+            f = s - j
+            # Shifts past +-K pile every bin's mass into an end bin: the table's ends hold those.
+            lo = jnp.clip(j.astype(jnp.int32) + k, 0, 2 * k)
+            hi = jnp.clip(lo + 1, 0, 2 * k)
+            mixed = (1.0 - f) * table[:, lo] + f * table[:, hi] + config.probability_floor * total
+            return jnp.mean(jnp.log(mixed), axis=0)
+
+        return paper
 
     def one(t):
         log_q = likelihood.prior_log(scale_depth_distribution(p, jnp.exp(t), config), config)
-        data = jnp.mean(jax.scipy.special.logsumexp(log_q + e, axis=-1))
-        return weight * data - 0.5 * jnp.square((t - prior.mean) / sigma)
+        return jnp.mean(jax.scipy.special.logsumexp(log_q + e, axis=-1))
 
-    return jax.lax.map(one, ts)
+    return lambda ts: jax.lax.map(one, ts)
+
+
+def _shift_table(p, likelihood):
+    """(C, sum_k L): C(j) = sum_i p(i) L(clip(i + j, 0, K - 1)) per ray for j = -K..K, column j + K.
+    As K shifted slices of the edge-padded L, summed in one pass (a gather of (rays, 2K + 1, K) indices
+    ran 3x slower)."""
+    k = p.shape[-1]
+    padded = jnp.concatenate(
+        [jnp.repeat(likelihood[:, :1], k, axis=1), likelihood, jnp.repeat(likelihood[:, -1:], k, axis=1)],
+        axis=1,
+    )
+    width = 2 * k + 1
+    table = sum(p[:, i, None] * padded[:, i : i + width] for i in range(k))
+    return table, jnp.sum(likelihood, axis=-1, keepdims=True)
 
 
 def _moments(ts, log_post):
@@ -130,9 +176,10 @@ def estimate_prior_scale(
     of the frames' weighted log-likelihoods (any per-ray constant); prior: N(m, sigma^2) on t;
     likelihood: the model whose ``prior_log`` turns p_net into q; ``ray_stride``: every stride-th ray
     in each direction of an (H, W, K) volume enters the mean (the estimate is a mean over thousands of
-    correlated rays: a 6x6 subsample, 1344 rays at 256x192, changes it little and costs 1/36). The grid
-    is evaluated point by point (``lax.map``): a (grid, rays, K) batch falls out of the CPU's caches
-    and ran 2-4x slower on the 2-core machine. Pure: jit, vmap and grad work."""
+    correlated rays: a 6x6 subsample, 1344 rays at 256x192, changes it little and costs 1/36). With the
+    paper's q the data term's table of shifts is built once for the three grids (``_data_term``);
+    another q is evaluated point by point (``lax.map``: a (grid, rays, K) batch falls out of the CPU's
+    caches and ran 2-4x slower on the 2-core machine). Pure: jit, vmap and grad work."""
     p = _rays(jnp.asarray(probabilities, jnp.float32), ray_stride)
     e = _rays(jnp.asarray(evidence, jnp.float32), ray_stride)
     m, sigma = prior.mean, jnp.maximum(prior.std, 1e-6)
@@ -140,8 +187,10 @@ def estimate_prior_scale(
     half = jax.lax.stop_gradient(jnp.clip(4.0 * sigma, delta, jnp.log(4.0)))
     unit = jnp.linspace(-1.0, 1.0, grid_size)
 
+    data = _data_term(p, e, likelihood, config)
+
     def log_post(ts):
-        return _log_posterior(ts, p, e, prior, likelihood, evidence_weight, config)
+        return evidence_weight * data(ts) - 0.5 * jnp.square((ts - m) / sigma)
 
     # Each grid is centred on the best point of the last and spans 4 of its posterior standard
     # deviations (at least one of its spacings): the spacing shrinks 5x or more per level.

@@ -262,3 +262,25 @@ def test_paper_evidence_estimates_from_the_untempered_frames_and_the_volume_keep
     assert abs(float(s.scale.mean) - float(states["volume"].scale.mean)) > 1e-3
     assert float(shared.scale.mean) == pytest.approx(float(s.scale.mean), abs=1e-5)
     np.testing.assert_allclose(np.asarray(shared.probabilities), np.asarray(s.probabilities), atol=1e-6)
+
+
+def test_the_shift_table_is_the_shifted_prior_at_every_scale():
+    """The paper prior's data term through the table of shifts equals the direct sum over the shifted,
+    floored prior: fractional shifts, shifts past either end of the range, and evidence so sharp that
+    exp(E) underflows away from its peak."""
+    rng = np.random.default_rng(5)
+    p = jnp.asarray(rng.dirichlet(np.ones(64) * 0.3, size=40), jnp.float32)
+    e = jnp.asarray(-rng.gamma(2.0, 3.0, size=(40, 64)), jnp.float32)
+    sharp = e.at[:10].multiply(60.0)  # down to about -1e4 nats: exp underflows to 0 in float32
+    ts = jnp.asarray([-6.0, -4.9, -1.3, -0.2, -0.0371, 0.0, 0.05, 0.5, 2.2, 4.7, 4.9, 7.0])
+    flat = fj.ScaleEstimate(0.0, 1e6)
+    for evidence in (e, sharp):
+        got = fj.scale_log_posterior(ts, p, evidence, flat, CFG, evidence_weight=1.0)
+        want = []
+        for t in ts:
+            log_q = fj.PaperLikelihood().prior_log(fj.scale_depth_distribution(p, jnp.exp(t), CFG), CFG)
+            want.append(jnp.mean(jax.scipy.special.logsumexp(log_q + evidence, axis=-1)))
+        # Up to one constant for all t (the evidence's per-ray maximum, which the table takes out).
+        got, want = np.asarray(got), np.asarray(want)
+        assert np.all(np.isfinite(got))
+        np.testing.assert_allclose(got - got[5], want - want[5], atol=2e-4)
