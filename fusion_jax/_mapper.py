@@ -180,26 +180,41 @@ def _warped_previous(previous: KeyframeState, intrinsics, pose, config):
     return _from_occupancy(occupancy, config)
 
 
+# The compiled steps return only the arrays they make, and the state is put together outside them: a
+# compiled function's output that is one of its inputs is a copy (XLA writes every array it returns;
+# about 3 ms per (H, W, K) array at 256x192x64 on the 2-core machine), and a keyframe's prior and
+# factors would otherwise be copied with every frame.
+
+
 @jit
-def _init_keyframe(image, normalised, pose, prior, config, warped, likelihood, scale, sequence):
+def _new_factors(prior, config, warped, likelihood, scale, sequence):
+    """(volume, prior_log, warped_log, zeros, the scale's prior) of a new keyframe."""
     estimate = scale.keyframe_prior(sequence)
     prior_log = _scaled_prior_log(prior, estimate, likelihood, scale, config)
     if warped is None:
         warped_log = jnp.zeros_like(prior_log)
     else:
         warped_log = likelihood.warped_log(warped, config)
-    evidence = jnp.zeros_like(prior_log)
+    zeros = jnp.zeros_like(prior_log)
+    return _volume(prior_log, warped_log, zeros), prior_log, warped_log, zeros, estimate
+
+
+def _init_keyframe(image, normalised, pose, prior, config, warped, likelihood, scale, sequence):
+    volume, prior_log, warped_log, zeros, estimate = _new_factors(
+        prior, config, warped, likelihood, scale, sequence
+    )
+    # No frame yet: the evidence and the scale's evidence are both the zeros (arrays are immutable).
     return KeyframeState(
         image,
         normalised,
         pose,
-        _volume(prior_log, warped_log, evidence),
+        volume,
         prior,
         jnp.asarray(0, jnp.int32),
         prior_log,
         warped_log,
-        evidence,
-        evidence,
+        zeros,
+        zeros,
         estimate,
         estimate,
         sequence,
@@ -300,7 +315,23 @@ def _no_information_for_nan(log_l: Float[Array, "*shape K"]) -> Float[Array, "*s
 
 def _fused(state, likelihood, config, *, finite: bool = False):
     """``state`` after multiplying in one frame's evidence: the evidence grows, the scale estimate (if it
-    adapts) is redone on all of it, and the volume is rebuilt from its factors.
+    adapts) is redone on all of it, and the volume is rebuilt from its factors (``_fused_leaves``)."""
+    return _with_leaves(state, _fused_leaves(state, likelihood, config, finite=finite))
+
+
+def _with_leaves(state, leaves):
+    """``state`` with the leaves ``_fused_leaves`` made (None: unchanged)."""
+    fields = ("probabilities", "frames_fused", "evidence", "scale", "prior_log", "scale_evidence")
+    changed = [(name, value) for name, value in zip(fields, leaves, strict=True) if value is not None]
+    return eqx.tree_at(
+        lambda s: tuple(getattr(s, name) for name, _ in changed), state, tuple(v for _, v in changed)
+    )
+
+
+def _fused_leaves(state, likelihood, config, *, finite: bool = False):
+    """(probabilities, frames_fused, evidence, scale, prior_log, scale_evidence) after one more frame;
+    prior_log and scale_evidence are None where they stay as they are (with a fixed scale; where the
+    scale model reads the volume's evidence).
 
     ``finite``: the likelihood is known to have no NaN (the mapper's own, made from a ``masked_ssd``,
     where a NaN SSD is already an invalid bin), so ``_no_information_for_nan``, four (H, W, K) passes
@@ -311,25 +342,22 @@ def _fused(state, likelihood, config, *, finite: bool = False):
     if not finite:
         log_l = _no_information_for_nan(log_l)
     evidence = _accumulated(state.evidence, log_l)
-    scale, prior_log, scale_evidence = state.scale, state.prior_log, state.scale_evidence
+    scale, prior_log, scale_evidence = state.scale, None, None
     if state.scale_model.adapts:
         source = evidence
         if state.scale_model.reads_paper_evidence:
             # A frame made without its untempered term (a plain volume) counts with its own.
             paper = likelihood.paper_log_likelihood
             paper = likelihood.log_likelihood if paper is None else paper
-            scale_evidence = _accumulated(scale_evidence, paper if finite else _no_information_for_nan(paper))
+            paper = paper if finite else _no_information_for_nan(paper)
+            scale_evidence = _accumulated(state.scale_evidence, paper)
             source = scale_evidence
         scale = state.scale_model.estimate(
             _network_distribution(state.prior), source, state.scale_prior, config
         )
         prior_log = _scaled_prior_log(state.prior, scale, state.likelihood, state.scale_model, config)
-    volume = _volume(prior_log, state.warped_log, evidence)
-    return eqx.tree_at(
-        lambda s: (s.probabilities, s.frames_fused, s.evidence, s.scale_evidence, s.scale, s.prior_log),
-        state,
-        (volume, state.frames_fused + 1, evidence, scale_evidence, scale, prior_log),
-    )
+    volume = _volume(state.prior_log if prior_log is None else prior_log, state.warped_log, evidence)
+    return volume, state.frames_fused + 1, evidence, scale, prior_log, scale_evidence
 
 
 def _accumulated(total, log_l):
@@ -340,7 +368,7 @@ def _accumulated(total, log_l):
 
 @jit
 def _fuse_ssd(state, masked, steps, config):
-    return _fused(state, _likelihood_of_ssd(state, masked, steps, config), config, finite=True)
+    return _fused_leaves(state, _likelihood_of_ssd(state, masked, steps, config), config, finite=True)
 
 
 # Each frame is two compilations, not one: the cost volume, then what it becomes. Compiled together,
@@ -352,20 +380,25 @@ def _add_frame(state, keyframe_normalised, reference_normalised, pose, intrinsic
     masked, steps = _frame_cost_volume(
         state, keyframe_normalised, reference_normalised, pose, intrinsics, config
     )
-    return _fuse_ssd(state, masked, steps, config)
+    return _with_leaves(state, _fuse_ssd(state, masked, steps, config))
 
 
-_likelihood_of_ssd_jit = jit(_likelihood_of_ssd)
+@jit
+def _likelihood_of_ssd_jit(state, masked, steps, config):
+    # The parallax steps go in and come back as they are: attached outside, not returned (a copy).
+    frame = _likelihood_of_ssd(state, masked, steps, config)
+    return eqx.tree_at(lambda f: f.steps, frame, None, is_leaf=lambda x: x is None)
 
 
 def _frame_log_likelihood(state, keyframe_normalised, reference_normalised, pose, intrinsics, config):
     masked, steps = _frame_cost_volume(
         state, keyframe_normalised, reference_normalised, pose, intrinsics, config
     )
-    return _likelihood_of_ssd_jit(state, masked, steps, config)
+    frame = _likelihood_of_ssd_jit(state, masked, steps, config)
+    return eqx.tree_at(lambda f: f.steps, frame, steps, is_leaf=lambda x: x is None)
 
 
-_fuse_frame = jit(_fused)
+_fuse_frame_leaves = jit(_fused_leaves)
 
 
 def _checked_frame(state, image, world_from_camera, intrinsics, config, keyframe_intrinsics=None):
@@ -503,7 +536,7 @@ def fuse_frame(
             check_array(likelihood.paper_log_likelihood, "likelihood.paper_log_likelihood", shape=shape)
     else:
         likelihood = check_array(likelihood, "likelihood", shape=shape)
-    return _fuse_frame(state, likelihood, config)
+    return _with_leaves(state, _fuse_frame_leaves(state, likelihood, config))
 
 
 @jit
