@@ -182,7 +182,7 @@ def _warped_previous(previous: KeyframeState, intrinsics, pose, config):
 
 # The compiled steps return only the arrays they make, and the state is put together outside them: a
 # compiled function's output that is one of its inputs is a copy (XLA writes every array it returns;
-# about 3 ms per (H, W, K) array at 256x192x64 on the 2-core machine), and a keyframe's prior and
+# 3-6 ms per (H, W, K) array at 256x192x64 on the 2-core machine), and a keyframe's prior and
 # factors would otherwise be copied with every frame.
 
 
@@ -313,12 +313,6 @@ def _no_information_for_nan(log_l: Float[Array, "*shape K"]) -> Float[Array, "*s
     return jnp.where(count > 0, jnp.where(nan, log_mean, x), 0.0)
 
 
-def _fused(state, likelihood, config, *, finite: bool = False):
-    """``state`` after multiplying in one frame's evidence: the evidence grows, the scale estimate (if it
-    adapts) is redone on all of it, and the volume is rebuilt from its factors (``_fused_leaves``)."""
-    return _with_leaves(state, _fused_leaves(state, likelihood, config, finite=finite))
-
-
 def _with_leaves(state, leaves):
     """``state`` with the leaves ``_fused_leaves`` made (None: unchanged)."""
     fields = ("probabilities", "frames_fused", "evidence", "scale", "prior_log", "scale_evidence")
@@ -329,7 +323,9 @@ def _with_leaves(state, leaves):
 
 
 def _fused_leaves(state, likelihood, config, *, finite: bool = False):
-    """(probabilities, frames_fused, evidence, scale, prior_log, scale_evidence) after one more frame;
+    """One frame's evidence multiplied in: the evidence grows, the scale estimate (if it adapts) is redone
+    on all of it, and the volume is rebuilt from its factors. Returns the leaves that change,
+    (probabilities, frames_fused, evidence, scale, prior_log, scale_evidence), for ``_with_leaves``;
     prior_log and scale_evidence are None where they stay as they are (with a fixed scale; where the
     scale model reads the volume's evidence).
 
