@@ -243,13 +243,6 @@ def _run(args, out_root: Path, argv=None) -> int:
             prior_source.calibration, prior_source.calibration_name = fj.PaperLikelihood(), "paper"
         if args.no_scale_adapt:
             prior_source.scale_model, prior_source.scale_name = fj.FixedScale(), "fixed"
-        lambda_normal = next(
-            lam
-            for lam in (args.lambda_normal, prior_source.lambda_normal, fj.NormalRegulariser.paper_weight)
-            if lam is not None
-        )
-        if lambda_normal != prior_source.lambda_normal:  # the fitted stopping rule is for its own lambda
-            prior_source.extraction_solver = fj.StencilNewton()
     except (DataError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -260,7 +253,7 @@ def _run(args, out_root: Path, argv=None) -> int:
         sequence.frames,
         prior_source,
         config,
-        lambda_normal=lambda_normal,
+        lambda_normal=args.lambda_normal,  # None: the source's fitted lambda (evaluate_sequence)
         pose_refinement=refinement,
         progress=not args.no_progress,
     )

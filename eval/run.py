@@ -382,13 +382,16 @@ def evaluate_sequence(
     prior_source: PriorSource,
     config: fj.FusionConfig,
     *,
-    lambda_normal: float = fj.NormalRegulariser.paper_weight,
+    lambda_normal: float | None = None,
     pose_refinement: fj.AbstractPoseRefinement = ROTATION_REFINEMENT,
     progress: bool = True,
 ) -> EvaluationResult:
     """Map the sequence keyframe by keyframe (keyframe policy: ``fj.inlier_fraction``) and score all variants.
 
-    ``lambda_normal``: the normal term's weight in every "Normals" row (TV keeps the paper's weight).
+    ``lambda_normal``: the normal term's weight in every "Normals" row (TV keeps the paper's weight); None
+    is the prior source's (its fitted lambda), else the paper's. The source's extraction solver (a
+    stopping rule fitted with its lambda) serves only that lambda; at another the normal term is solved
+    with ``fj.StencilNewton()``, as ``python -m eval --lambda-normal`` does.
     ``pose_refinement``: how each frame's pose is corrected against its keyframe before the inlier test
     and the fusion (``fj.refine_pose``; ``fj.NoPoseRefinement()`` keeps the given poses, as the paper does).
 
@@ -404,8 +407,12 @@ def evaluate_sequence(
 
 
 def _evaluate(frames, prior_source, config, lambda_normal, refinement, progress, clock, start):
+    fitted = prior_source.lambda_normal
+    if lambda_normal is None:
+        lambda_normal = fj.NormalRegulariser.paper_weight if fitted is None else fitted
+    solver = prior_source.extraction_solver if lambda_normal == fitted else fj.StencilNewton()
     weights = {fj.NormalRegulariser: {"weight": lambda_normal}}
-    solvers = {fj.NormalRegulariser: prior_source.extraction_solver}
+    solvers = {fj.NormalRegulariser: solver}
     results: list[KeyframeResult] = []
     current: _Keyframe | None = None
     pixels = None
@@ -454,5 +461,5 @@ def _evaluate(frames, prior_source, config, lambda_normal, refinement, progress,
         scale_model=prior_source.scale_name,
         pose_refinement=repr(refinement),
         lambda_normal=lambda_normal,
-        extraction=solver_name(prior_source.extraction_solver),
+        extraction=solver_name(solver),
     )

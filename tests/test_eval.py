@@ -300,3 +300,27 @@ def test_throughput_bad_input_is_one_line_exit_2(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0], err
     assert not (tmp_path / "t.json").exists()
+
+
+def test_evaluate_sequence_pairs_a_fitted_stopping_rule_only_with_its_own_lambda(tiny_sequence):
+    """A prior source whose stopping rule was fitted with its lambda: evaluate_sequence without a lambda
+    uses both (as `python -m eval` does); at another lambda the rule is not used, StencilNewton() is."""
+    import fusion_jax as fj
+    from eval.priors import PriorSource, solver_name
+    from eval.run import evaluate_sequence
+    from fusion_jax.data import load_tum
+
+    config = fj.FusionConfig(width=32, height=24)
+    frames = load_tum(tiny_sequence, config=config, max_frames=2).frames
+    source = PriorSource(config)
+    source.lambda_normal = 1e4
+    source.extraction_solver = fj.StencilNewton(max_steps=3, early_stop=True)
+    kept = evaluate_sequence(frames, source, config, pose_refinement=fj.NoPoseRefinement(), progress=False)
+    assert kept.lambda_normal == 1e4
+    assert kept.extraction == solver_name(source.extraction_solver)
+    other = evaluate_sequence(
+        frames, source, config, lambda_normal=1e7, pose_refinement=fj.NoPoseRefinement(), progress=False
+    )
+    assert other.lambda_normal == 1e7
+    assert other.extraction == solver_name(fj.StencilNewton())
+    assert source.extraction_solver == fj.StencilNewton(max_steps=3, early_stop=True)  # left as it was
