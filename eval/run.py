@@ -406,11 +406,20 @@ def evaluate_sequence(
         )
 
 
-def _evaluate(frames, prior_source, config, lambda_normal, refinement, progress, clock, start):
+def normal_term(
+    prior_source: PriorSource, lambda_normal: float | None = None
+) -> tuple[float, fj.AbstractExtractionSolver]:
+    """(lambda, extraction solver) of the "Normals" rows: ``lambda_normal``, None the source's fitted one
+    (else the paper's); the source's solver (a stopping rule fitted with its lambda) at that lambda only,
+    ``fj.StencilNewton()`` at another."""
     fitted = prior_source.lambda_normal
     if lambda_normal is None:
         lambda_normal = fj.NormalRegulariser.paper_weight if fitted is None else fitted
-    solver = prior_source.extraction_solver if lambda_normal == fitted else fj.StencilNewton()
+    return lambda_normal, prior_source.extraction_solver if lambda_normal == fitted else fj.StencilNewton()
+
+
+def _evaluate(frames, prior_source, config, lambda_normal, refinement, progress, clock, start):
+    lambda_normal, solver = normal_term(prior_source, lambda_normal)
     weights = {fj.NormalRegulariser: {"weight": lambda_normal}}
     solvers = {fj.NormalRegulariser: solver}
     results: list[KeyframeResult] = []

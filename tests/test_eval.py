@@ -307,20 +307,19 @@ def test_evaluate_sequence_pairs_a_fitted_stopping_rule_only_with_its_own_lambda
     uses both (as `python -m eval` does); at another lambda the rule is not used, StencilNewton() is."""
     import fusion_jax as fj
     from eval.priors import PriorSource, solver_name
-    from eval.run import evaluate_sequence
+    from eval.run import evaluate_sequence, normal_term
     from fusion_jax.data import load_tum
 
     config = fj.FusionConfig(width=32, height=24)
-    frames = load_tum(tiny_sequence, config=config, max_frames=2).frames
     source = PriorSource(config)
-    source.lambda_normal = 1e4
-    source.extraction_solver = fj.StencilNewton(max_steps=3, early_stop=True)
-    kept = evaluate_sequence(frames, source, config, pose_refinement=fj.NoPoseRefinement(), progress=False)
-    assert kept.lambda_normal == 1e4
-    assert kept.extraction == solver_name(source.extraction_solver)
-    other = evaluate_sequence(
-        frames, source, config, lambda_normal=1e7, pose_refinement=fj.NoPoseRefinement(), progress=False
-    )
-    assert other.lambda_normal == 1e7
-    assert other.extraction == solver_name(fj.StencilNewton())
-    assert source.extraction_solver == fj.StencilNewton(max_steps=3, early_stop=True)  # left as it was
+    rule = fj.StencilNewton(max_steps=3, early_stop=True)
+    source.lambda_normal, source.extraction_solver = 1e4, rule
+    assert normal_term(source) == (1e4, rule)
+    assert normal_term(source, 1e4) == (1e4, rule)
+    assert normal_term(source, 1e7) == (1e7, fj.StencilNewton())
+    assert normal_term(PriorSource(config)) == (fj.NormalRegulariser.paper_weight, fj.StencilNewton())
+    # And evaluate_sequence runs with them (a 2-frame scene at 32x24).
+    frames = load_tum(tiny_sequence, config=config, max_frames=2).frames
+    result = evaluate_sequence(frames, source, config, pose_refinement=fj.NoPoseRefinement(), progress=False)
+    assert (result.lambda_normal, result.extraction) == (1e4, solver_name(rule))
+    assert source.extraction_solver == rule  # left as it was
