@@ -32,6 +32,11 @@ def depth_to_bin(depth: Float[ArrayLike, "*shape"], config: FusionConfig) -> Int
     return jnp.clip(jnp.floor(u * config.num_bins), 0, config.num_bins - 1).astype(jnp.int32)
 
 
+def bin_log_width(config: FusionConfig) -> Float[Array, ""]:
+    """Delta, the width of every bin in log-depth: log(max_depth / min_depth) / K."""
+    return (jnp.log(config.max_depth) - jnp.log(config.min_depth)) / config.num_bins
+
+
 def scale_depth_distribution(
     probabilities: Float[ArrayLike, "*shape K"], factor: Float[ArrayLike, ""], config: FusionConfig
 ) -> Float[Array, "*shape K"]:
@@ -44,8 +49,7 @@ def scale_depth_distribution(
     length to the camera's: d = d_c f_x / f_c. Differentiable in ``factor`` and the probabilities.
     """
     k = config.num_bins
-    delta = (jnp.log(config.max_depth) - jnp.log(config.min_depth)) / k
-    s = jnp.log(jnp.asarray(factor, jnp.float32)) / delta
+    s = jnp.log(jnp.asarray(factor, jnp.float32)) / bin_log_width(config)
     idx = jnp.arange(k, dtype=jnp.float32)
     t = jnp.clip(idx + s, 0.0, k - 1.0)
     m = jnp.maximum(0.0, 1.0 - jnp.abs(idx[None, :] - t[:, None]))

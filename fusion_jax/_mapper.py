@@ -507,8 +507,7 @@ def frame_log_likelihood(
     untempered -SSD / T beside it (``paper_log_likelihood``). It depends on the state only through the
     keyframe's image, pose, likelihood model and scale model and the count n of frames it has fused:
     volumes of one keyframe that fused the same frames (the ablations of ``python -m eval``) can share
-    it, one cost volume per frame
-    instead of one per volume."""
+    it, one cost volume per frame instead of one per volume."""
     return _frame_log_likelihood(
         *_checked_frame(state, image, world_from_camera, intrinsics, config, keyframe_intrinsics)
     )

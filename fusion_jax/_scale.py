@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._bins import scale_depth_distribution
+from ._bins import bin_log_width, scale_depth_distribution
 from ._config import FusionConfig
 from ._likelihood import PAPER_LIKELIHOOD, AbstractLikelihood, PaperLikelihood
 
@@ -90,12 +90,15 @@ def scale_log_posterior(
     """J(t) of the module docstring at each t in ``log_scales``, up to a constant (all rays used)."""
     p = jnp.asarray(probabilities).reshape(-1, jnp.shape(probabilities)[-1])
     e = jnp.asarray(evidence).reshape(p.shape)
-    return _log_posterior(jnp.asarray(log_scales), p, e, prior, likelihood, evidence_weight, config)
-
-
-def _log_posterior(ts, p, e, prior, likelihood, weight, config):
+    data = _data_term(p, e, likelihood, config)
     sigma = jnp.maximum(prior.std, 1e-6)
-    return weight * _data_term(p, e, likelihood, config)(ts) - 0.5 * jnp.square((ts - prior.mean) / sigma)
+    return _log_posterior(jnp.asarray(log_scales), data, prior.mean, sigma, evidence_weight)
+
+
+def _log_posterior(ts, data, mean, sigma, weight):
+    """J at each t in ``ts``: eta D(t) (``data``, a ``_data_term``) plus the log of the prior N(mean,
+    sigma^2) on t, up to a constant."""
+    return weight * data(ts) - 0.5 * jnp.square((ts - mean) / sigma)
 
 
 def _data_term(p, e, likelihood, config):
@@ -114,7 +117,7 @@ def _data_term(p, e, likelihood, config):
     evaluated point by point."""
     # The evidence's own per-ray constant does not depend on t: remove it for a safe exponential.
     e = e - jax.lax.stop_gradient(jnp.max(e, axis=-1, keepdims=True))
-    delta = (jnp.log(config.max_depth) - jnp.log(config.min_depth)) / config.num_bins
+    delta = bin_log_width(config)
     if isinstance(likelihood, PaperLikelihood):
         table, total = _shift_table(p, jnp.exp(e))
         k = p.shape[-1]
@@ -183,14 +186,14 @@ def estimate_prior_scale(
     p = _rays(jnp.asarray(probabilities, jnp.float32), ray_stride)
     e = _rays(jnp.asarray(evidence, jnp.float32), ray_stride)
     m, sigma = prior.mean, jnp.maximum(prior.std, 1e-6)
-    delta = (jnp.log(config.max_depth) - jnp.log(config.min_depth)) / config.num_bins
+    delta = bin_log_width(config)
     half = jax.lax.stop_gradient(jnp.clip(4.0 * sigma, delta, jnp.log(4.0)))
     unit = jnp.linspace(-1.0, 1.0, grid_size)
 
     data = _data_term(p, e, likelihood, config)
 
     def log_post(ts):
-        return evidence_weight * data(ts) - 0.5 * jnp.square((ts - m) / sigma)
+        return _log_posterior(ts, data, m, sigma, evidence_weight)
 
     # Each grid is centred on the best point of the last and spans 4 of its posterior standard
     # deviations (at least one of its spacings): the spacing shrinks 5x or more per level.
