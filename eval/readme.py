@@ -15,6 +15,8 @@ Reads the run summaries in ``results/`` (committed; each names the command and m
 - ``extraction_calibration.json``: ``python -m train.calibrate_extraction --report``'s fit of the
   extraction's stopping rule with lambda;
 - ``pose_calibration.json``: ``python -m train.calibrate_pose --report``'s fit of the pose refinement;
+- ``scale_diagnostic.json``: ``python -m eval.scale_diagnostic``'s reading of what a sequence's own
+  evidence says about the prior's scale, against ground truth (a diagnostic, never a fit);
 - ``throughput.json``: ``python -m eval.throughput``'s end-to-end times of ``fusion-jax reconstruct``
   and ``make eval``, cold and warm, with their targets met or missed;
 
@@ -347,6 +349,60 @@ def scale_section(c: dict) -> list[str]:
     return [*lines, ""]
 
 
+def scale_diagnostic_section(r: dict) -> list[str]:
+    """``python -m eval.scale_diagnostic``: what a sequence's own evidence says about the prior's scale,
+    against ground truth (a diagnostic, never a fit)."""
+    s, a, ph = r["shipped"], r["evidence_alone"], r["photometric"]
+
+    def corr(x):
+        return "-" if x is None else f"{x:.2f}"
+
+    lines = [
+        f"### Can {r['sequence']} tell the prior's scale? (`python -m eval.scale_diagnostic`)",
+        "",
+        *provenance_lines("scale_diagnostic.json", r),
+        f"A diagnostic that reads ground truth (never a fit): {r['frames']} frames, {r['keyframes']} "
+        "keyframes tabulated as `python -m train.calibrate_scale` tabulates its non-TUM sources, scored "
+        "with the same functions. Oracle t* = log(median GT / median network depth): mean "
+        f"{r['oracle_mean']:+.3f}, std {r['oracle_std']:.3f} over the keyframes.",
+        "",
+        "| estimate of t = log s | RMS log error | mean error | correlation with t* |",
+        "|---|---|---|---|",
+        f"| none (t = 0, the unadapted prior) | {s['rms_log_error_unadapted']:.3f} | - | - |",
+        f"| shipped ScaleAdaptation ({r['scale_model'].get('evidence')} evidence) | "
+        f"{s['rms_log_error']:.3f} | {s['mean_log_error']:+.3f} | {corr(s['correlation'])} |",
+    ]
+    for model, v in a.items():
+        lines.append(
+            f"| {model} evidence alone (max of D(t), no prior) | {v['rms_log_error']:.3f} | "
+            f"{v['mean_log_error']:+.3f} | {corr(v['correlation'])} |"
+        )
+    err = ph["confident_median_log_error"]
+    lines += [
+        "",
+        "The untempered photometric evidence where it is confident (more than half its mass within one "
+        f"bin): {100 * ph['confident_share']:.1f} % of the rays with GT, median log(depth / GT) there "
+        f"{'-' if err is None else f'{err:+.3f}'} (keyframe mean); the GT bin's median rank by the evidence "
+        f"{ph['gt_bin_rank_median']:.1f} of {r.get('num_bins', 64)} (0 best, 31.5 chance).",
+        "",
+        "What the scale alone can do for the prior (at the tabulated rays): L1-rel of the expected depth and "
+        "NLL of the GT bin, for the network's own distribution and the calibrated prior:",
+        "",
+        "| scale | network L1-rel | network NLL | calibrated prior L1-rel | calibrated prior NLL |",
+        "|---|---|---|---|---|",
+    ]
+    labels = {
+        "unscaled": "none",
+        "shipped": "the shipped estimates",
+        "sequence_oracle": "one oracle scale for the sequence (exp mean t*)",
+        "keyframe_oracle": "each keyframe's oracle t*",
+    }
+    for key, label in labels.items():
+        n, c = r["ceiling"][key]["network"], r["ceiling"][key]["calibrated_prior"]
+        lines.append(f"| {label} | {n['l1_rel']:.3f} | {n['nll']:.3f} | {c['l1_rel']:.3f} | {c['nll']:.3f} |")
+    return lines + [""]
+
+
 def extraction_section(c: dict) -> list[str]:
     """The stopping rule fitted with lambda (``python -m train.calibrate_extraction --report``)."""
     rule, chosen, previous = c["rule"], c["at_chosen_lambda"], c.get("at_previous_lambda")
@@ -562,6 +618,7 @@ def render(results: Path) -> str:
         "extraction_calibration.json",
         "throughput.json",
         "pose_calibration.json",
+        "scale_diagnostic.json",
     }
     evals = [
         p
@@ -585,6 +642,8 @@ def render(results: Path) -> str:
         lines += warp_section(json.loads((results / "calibration_warp.json").read_text()))
     if (results / "scale_calibration.json").is_file():
         lines += scale_section(json.loads((results / "scale_calibration.json").read_text()))
+    if (results / "scale_diagnostic.json").is_file():
+        lines += scale_diagnostic_section(json.loads((results / "scale_diagnostic.json").read_text()))
     if (results / "extraction_calibration.json").is_file():
         lines += extraction_section(json.loads((results / "extraction_calibration.json").read_text()))
     if (results / "pose_calibration.json").is_file():
