@@ -438,8 +438,9 @@ def add_frame(
 
 
 # Compiled with XLA's default options, not ``_compile.jit``'s: without the YNNPACK fusions this program
-# (the alignment cost's log-sum-exp over the bins, on batches of 19 rotations) ran several times slower
-# on the 2-core machine; ``make bench`` times it (the "pose refinement" row).
+# (the alignment cost's log-sum-exp over the bins) ran slower on the 2-core machine (73 against 66 ms a
+# frame in a scratch timing at c0b9e91; several times slower when the search's 19 rotations were one
+# vmapped batch); ``make bench`` times it (the "pose refinement" row).
 @eqx.filter_jit
 def _refine_pose(state, keyframe_normalised, reference_normalised, pose, intrinsics, config, refinement):
     keyframe_intrinsics, frame_intrinsics = intrinsics  # see _checked_frame

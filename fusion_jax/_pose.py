@@ -221,7 +221,7 @@ def quadratic_search(f, x0: Float[Array, " 3"], step: float, rounds: int) -> Flo
     """Minimise f over a 3-vector by fitted quadratics on shrinking grids.
 
     Each round evaluates f on 19 points x + step g, g in {-1, 0, 1}^3 with at most two non-zero
-    coordinates (one batched pass), fits a quadratic by least squares and moves to its minimum where
+    coordinates, fits a quadratic by least squares and moves to its minimum where
     the fit is convex and the minimum lies within 1.5 steps of x, else to the grid's best point; a move
     that does not lower f is refused. The step halves every round. Why not derivatives: bilinear
     interpolation makes f piecewise smooth, its exact Hessian measures the kinks between pixels (far
@@ -236,7 +236,13 @@ def quadratic_search(f, x0: Float[Array, " 3"], step: float, rounds: int) -> Flo
         [jnp.ones((grid.shape[0], 1)), grid, grid[:, i] * grid[:, j] * jnp.where(i == j, 0.5, 1.0)], axis=1
     )
     fit = jnp.linalg.pinv(design)  # (10, 19): the least-squares coefficients of the 19 values
-    batched = jax.vmap(f)
+    # One point after another (lax.map), not one vmapped batch: a batch of 19 rotations x the rays x the
+    # bins falls out of the CPU's caches, and the search ran 1.6x slower (92 ms against 58 ms on the
+    # 2-core machine at 256x192x64, the bench pair; /tmp scratch timing at c0b9e91).
+
+    def batched(points):
+        return jax.lax.map(f, points)
+
 
     def one_round(r, carry):
         x, fx = carry
