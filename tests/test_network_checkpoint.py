@@ -1,5 +1,9 @@
 """The single-file checkpoint: round trip, clear errors, and PriorNetwork predictions."""
 
+import hashlib
+import json
+from pathlib import Path
+
 import jax
 import numpy as np
 import pytest
@@ -142,6 +146,38 @@ def test_shipped_checkpoint_loads():
     assert hist.shape == (64,) and abs(hist.sum() - 1) < 1e-4
     assert m["steps"] > 0 and "l1_rel_expected" in m["validation"]
     assert all(d["kind"] != "tum" for d in m["training_data"])
+
+
+def test_shape_table_holds_the_shipped_architecture_as_traced(tmp_path):
+    """The stored parameter shapes (fusion_jax/assets/architecture_shapes.json) are what model.init gives
+    for the model code as it is: a stale entry (model code edited, table not rewritten) fails here, and
+    the writer rewrites it."""
+    from fusion_jax.network import _checkpoint
+    from fusion_jax.network._checkpoint import (
+        MODEL_SOURCES,
+        SHAPES_TABLE,
+        _shapes_table,
+        architecture_args,
+        architecture_key,
+        traced_architecture_shapes,
+    )
+    from train.architecture_shapes import main
+
+    args = architecture_args(load_checkpoint(DEFAULT_CHECKPOINT).metadata)
+    table = _shapes_table()
+    key = architecture_key(*args)
+    assert key in table, f"{SHAPES_TABLE} has no {key!r}: rerun python -m train.architecture_shapes"
+    assert table[key] == traced_architecture_shapes(*args)
+    # The key holds the digest of the model's source files (an edited model misses and is traced).
+    digest = hashlib.sha256()
+    for name in MODEL_SOURCES:
+        digest.update((Path(_checkpoint.__file__).parent / name).read_bytes())
+    assert key.endswith(f"code={digest.hexdigest()[:16]}")
+    out = tmp_path / "shapes.json"
+    assert main(["--out", str(out)]) == 0
+    written = json.loads(out.read_text())
+    assert list(written) == [key]
+    assert {c: {k: tuple(v) for k, v in s.items()} for c, s in written[key].items()} == table[key]
 
 
 def test_stored_fusion_calibration_is_read_once_for_every_user(tiny, tmp_path):

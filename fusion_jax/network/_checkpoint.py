@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -122,13 +123,48 @@ def load_checkpoint(path: str | os.PathLike, *, expected: dict | None = None) ->
     return Checkpoint(variables=variables, metadata=meta)
 
 
-@functools.lru_cache(maxsize=16)
-def _architecture_shapes(
+# The parameter shapes of known architectures (``architecture_key``), written by
+# ``python -m train.architecture_shapes``: tracing ``model.init`` for them takes 1.5-3.6 s of every
+# process that loads the shipped checkpoint (a fresh ``fusion-jax`` or ``python -m eval``), for a table
+# that changes only with the model's code. The key holds a digest of that code (``MODEL_SOURCES``), so an
+# edited model is traced, never checked against a stale entry; a test traces every entry again.
+SHAPES_TABLE = Path(__file__).resolve().parent.parent / "assets" / "architecture_shapes.json"
+MODEL_SOURCES = ("_model.py", "_efficientnet.py", "_resnet.py", "_layers.py")
+
+
+@functools.cache
+def _model_digest() -> str:
+    here = Path(__file__).resolve().parent
+    digest = hashlib.sha256()
+    for name in MODEL_SOURCES:
+        digest.update((here / name).read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def architecture_key(
+    backbone: str, num_bins: int, bottleneck: int, decoder: tuple[int, ...], h: int, w: int
+) -> str:
+    """The table's key of one architecture at one input size, for the model code as it is now."""
+    layers = ",".join(map(str, decoder))
+    return f"{backbone} K={num_bins} bottleneck={bottleneck} decoder={layers} {h}x{w} code={_model_digest()}"
+
+
+@functools.cache
+def _shapes_table() -> dict[str, dict[str, dict[str, tuple[int, ...]]]]:
+    try:
+        raw = json.loads(SHAPES_TABLE.read_text())
+    except (OSError, ValueError):  # no table (or a broken one): every architecture is traced
+        return {}
+    return {
+        key: {coll: {k: tuple(v) for k, v in shapes.items()} for coll, shapes in entry.items()}
+        for key, entry in raw.items()
+    }
+
+
+def traced_architecture_shapes(
     backbone: str, num_bins: int, bottleneck: int, decoder: tuple[int, ...], h: int, w: int
 ) -> dict[str, dict[str, tuple[int, ...]]]:
-    """The parameter shapes per collection of an architecture: ``model.init`` traced by ``eval_shape``.
-    Cached: tracing the network takes seconds (3.6 s for EfficientNet-Lite0 on a 2-core AMD EPYC), and a
-    process loads the same architecture again and again (each sequence of ``python -m eval``, tests)."""
+    """The parameter shapes per collection of an architecture: ``model.init`` traced by ``eval_shape``."""
     import jax.numpy as jnp
 
     from ._model import DepthPriorNet
@@ -140,17 +176,34 @@ def _architecture_shapes(
     return {coll: _shapes(dict(want.get(coll, {}))) for coll in ("params", "batch_stats")}
 
 
+@functools.lru_cache(maxsize=16)
+def _architecture_shapes(
+    backbone: str, num_bins: int, bottleneck: int, decoder: tuple[int, ...], h: int, w: int
+) -> dict[str, dict[str, tuple[int, ...]]]:
+    """``traced_architecture_shapes``, read from the table where it holds the architecture. Cached: a
+    process loads the same architecture again and again (each sequence of ``python -m eval``, tests)."""
+    stored = _shapes_table().get(architecture_key(backbone, num_bins, bottleneck, decoder, h, w))
+    if stored is not None:
+        return stored
+    return traced_architecture_shapes(backbone, num_bins, bottleneck, decoder, h, w)
+
+
+def architecture_args(meta: dict) -> tuple:
+    """(backbone, num_bins, bottleneck, decoder, h, w) of a checkpoint's metadata: what its parameter
+    shapes depend on (``traced_architecture_shapes``, ``architecture_key``)."""
+    return (
+        meta["backbone"],
+        int(meta["num_bins"]),
+        int(meta["bottleneck_features"]),
+        tuple(int(f) for f in meta["decoder_features"]),
+        int(meta.get("height", 64)),
+        int(meta.get("width", 64)),
+    )
+
+
 def _check_shapes(path: Path, meta: dict, variables: dict) -> None:
-    h, w = int(meta.get("height", 64)), int(meta.get("width", 64))
     try:
-        want = _architecture_shapes(
-            meta["backbone"],
-            int(meta["num_bins"]),
-            int(meta["bottleneck_features"]),
-            tuple(int(f) for f in meta["decoder_features"]),
-            h,
-            w,
-        )
+        want = _architecture_shapes(*architecture_args(meta))
     except ValueError as e:
         raise CheckpointError(f"{path}: {e}") from None
     for coll in ("params", "batch_stats"):

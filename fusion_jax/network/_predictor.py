@@ -40,7 +40,10 @@ class PriorNetwork:
             bottleneck_features=int(meta["bottleneck_features"]),
             decoder_features=tuple(int(f) for f in meta["decoder_features"]),
         )
-        self.variables = jax.tree.map(jnp.asarray, checkpoint.variables)
+        # device_put, not jnp.asarray per leaf: on jax 0.10 asarray of a NumPy array compiles a small
+        # program per distinct shape (59 for EfficientNet-Lite0: 1.25 s of every process that loads the
+        # checkpoint, against 0.06 s; scratch timing at c0b9e91, 2-core machine). Same values and dtypes.
+        self.variables = jax.device_put(checkpoint.variables)
         self._apply = jax.jit(lambda v, x: self.model.apply(v, x, train=False))
 
     @classmethod
