@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, UInt
 
 
 def normalise_image(image: Float[ArrayLike, "H W C"]) -> Float[Array, "H W C"]:
@@ -22,9 +22,12 @@ def normalise_image(image: Float[ArrayLike, "H W C"]) -> Float[Array, "H W C"]:
 
 
 class BilinearTaps:
-    """Where and how to interpolate: the flat index of the top-left tap, the fractions, the validity."""
+    """Where and how to interpolate: the flat index of the top-left tap (unsigned, see
+    ``bilinear_taps``), the fractions, the validity."""
 
-    def __init__(self, index: Int[ArrayLike, "*shape"], fu, fv, valid: Bool[ArrayLike, "*shape"], width: int):
+    def __init__(
+        self, index: UInt[ArrayLike, "*shape"], fu, fv, valid: Bool[ArrayLike, "*shape"], width: int
+    ):
         self.index, self.fu, self.fv, self.valid, self.width = index, fu, fv, valid, width
 
     def sample(self, plane: Float[ArrayLike, "H W"]) -> Float[Array, "*shape"]:
@@ -52,7 +55,11 @@ def bilinear_taps(
     v = jnp.clip(jnp.where(jnp.isfinite(v), v, 0.0), 0.0, height - 1.0)
     u0 = jnp.clip(jnp.floor(u), 0.0, width - 2.0)
     v0 = jnp.clip(jnp.floor(v), 0.0, height - 2.0)
-    index = (v0 * width + u0).astype(jnp.int32)
+    # Unsigned: indexing with a signed array makes every gather first map negative indices to the end
+    # (i < 0 -> i + n), a select per tap that these indices (clamped inside the image) never need. Bitwise
+    # the same samples; on the 2-core machine the pose search ran 1.4x faster and the cost volume 1.08x
+    # (interleaved in one process at 256x192x64, the bench pair; /tmp scratch timing at 98dadee).
+    index = (v0 * width + u0).astype(jnp.uint32)
     return BilinearTaps(index, u - u0, v - v0, valid, width)
 
 

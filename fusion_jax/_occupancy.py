@@ -71,7 +71,7 @@ def warp_occupancy(
     # Trilinear: bilinear in (u, v) on the two bin slices around b, gathering single voxels from the
     # flat grid (the pixel index times K plus the bin), never whole rays.
     flat = occupancy.reshape(-1)
-    base = taps.index * k + b0.astype(jnp.int32)
+    base = taps.index * k + b0.astype(jnp.uint32)  # unsigned, as the taps' index (bilinear_taps)
     value = _trilinear(flat, base, taps.fu, taps.fv, fb, w * k, k)
     return jnp.where(inside, value, config.unknown_occupancy)
 
