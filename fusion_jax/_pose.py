@@ -236,18 +236,14 @@ def quadratic_search(f, x0: Float[Array, " 3"], step: float, rounds: int) -> Flo
         [jnp.ones((grid.shape[0], 1)), grid, grid[:, i] * grid[:, j] * jnp.where(i == j, 0.5, 1.0)], axis=1
     )
     fit = jnp.linalg.pinv(design)  # (10, 19): the least-squares coefficients of the 19 values
-    # One point after another (lax.map), not one vmapped batch: a batch of 19 rotations x the rays x the
-    # bins falls out of the CPU's caches, and the search ran 1.6x slower (92 ms against 58 ms on the
-    # 2-core machine at 256x192x64, the bench pair; /tmp scratch timing at c0b9e91).
-
-    def batched(points):
-        return jax.lax.map(f, points)
-
 
     def one_round(r, carry):
         x, fx = carry
         h = step * 0.5**r
-        values = batched(x + h * grid)
+        # One point after another (lax.map), not one vmapped batch: a batch of 19 rotations x the rays x the
+        # bins falls out of the CPU's caches, and the search ran 1.6x slower (92 ms against 58 ms on the
+        # 2-core machine at 256x192x64, the bench pair; /tmp scratch timing at c0b9e91).
+        values = jax.lax.map(f, x + h * grid)
         c = fit @ values
         a = jnp.zeros((3, 3), values.dtype).at[i, j].set(c[4:]).at[j, i].set(c[4:])
         convex = jnp.linalg.eigvalsh(a)[0] > 0
